@@ -1,0 +1,214 @@
+"""The three sliding-mode controllers (SPEC 3) as pure functions.
+
+A controller is `step(gains, state, obs, t) -> (tau, state)`: gains and state are pytrees, obs is
+an `Observation`, t in s, tau in N m. The maths is written once over the array namespace of its
+inputs, so the same law runs jitted in JAX (the rollout) and in plain numpy (the MuJoCo C
+reference loop in `reference.py`). Every array may carry leading batch axes: joints are the last
+axis, (..., 6); the mass matrix is (..., 6, 6); RBF weights are (..., m, 6).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from .config import Config, GAIN_NAMES, GFTSMConfig, TSMConfig
+
+NUM_JOINTS = 6
+
+
+def _xp(x: Any):
+    """numpy for numpy inputs, jax.numpy for everything else (jax arrays, tracers)."""
+    return np if isinstance(x, (np.ndarray, np.generic, float)) else jnp
+
+
+class Observation(NamedTuple):
+    """What the controller sees at the start of a step. Angles rad, rates rad/s, N m, kg m^2."""
+    q: Any           # (..., 6) joint angles
+    qvel: Any        # (..., 6) joint rates
+    q_ref: Any       # (..., 6) q_d
+    qvel_ref: Any    # (..., 6) qdot_d
+    qacc_ref: Any    # (..., 6) qddot_d
+    mass: Any        # (..., 6, 6) nominal M0(q)
+    bias: Any        # (..., 6) nominal C0 qdot + G0
+
+
+class TSMGains(NamedTuple):
+    """The six tuned gains of ALSSA-RBFTSM / RBF-FNTSM (eq. 6, 12)."""
+    alpha: Any
+    beta: Any
+    k1: Any
+    k2: Any
+    k3: Any
+    k4: Any
+
+
+class GFTSMGains(NamedTuple):
+    """GFTSM gains: surface alpha, beta (eq. 6 form); reaching law phi (linear), gamma (power)."""
+    alpha: Any
+    beta: Any
+    phi: Any
+    gamma: Any
+
+
+class RBFState(NamedTuple):
+    weights: Any     # (..., m, 6) W_hat, W_hat(0) = 0
+
+
+class NoState(NamedTuple):
+    pass
+
+
+def _matvec(mat, vec):
+    return _xp(vec).einsum("...ij,...j->...i", mat, vec)
+
+
+# -- building blocks -------------------------------------------------------------------------
+
+def bipolar_sigmoid(x):
+    """2 / (1 + e^-x) - 1 = tanh(x / 2): odd, in (-1, 1). SPEC 3 reads eq. 11-13's sigmoid so."""
+    return _xp(x).tanh(0.5 * x)
+
+
+def sliding_surface(alpha, beta, lam, e, edot):
+    """Eq. 6: s = edot + alpha e + beta |e|^lam sgn(e)."""
+    xp = _xp(e)
+    return edot + alpha * e + beta * xp.abs(e) ** lam * xp.sign(e)
+
+
+def adaptive_exponent(s, a1, a2):
+    """Eq. 10, element-wise: max(a1, |s|) where |s| >= 1, else min(a2, |s|)."""
+    xp = _xp(s)
+    mag = xp.abs(s)
+    return xp.where(mag >= 1.0, xp.maximum(a1, mag), xp.minimum(a2, mag))
+
+
+def novel_reaching(gains: TSMGains, s, a1, a2):
+    """Eq. 12's right-hand side, negated: k1|s|^a1 sig(s) + k2|s|^a2 tanh(s) + k3|s|^a3 f(s) + k4 s."""
+    xp = _xp(s)
+    mag = xp.abs(s)
+    a3 = adaptive_exponent(s, a1, a2)
+    f = xp.where(mag >= 1.0, bipolar_sigmoid(s), xp.tanh(s))          # eq. 11
+    return (gains.k1 * mag ** a1 * bipolar_sigmoid(s) + gains.k2 * mag ** a2 * xp.tanh(s)
+            + gains.k3 * mag ** a3 * f + gains.k4 * s)
+
+
+def multipower_reaching(gains: TSMGains, s, a1, a2):
+    """Eq. 9's right-hand side, negated (the traditional law, sgn everywhere)."""
+    xp = _xp(s)
+    mag, sgn = xp.abs(s), xp.sign(s)
+    a3 = adaptive_exponent(s, a1, a2)
+    return (gains.k1 * mag ** a1 * sgn + gains.k2 * mag ** a2 * sgn + gains.k3 * mag ** a3 * sgn
+            + gains.k4 * s)
+
+
+def rbf_features(x, centres, width):
+    """Eq. 14: h_j = exp(-||x - c_j 1||^2 / (2 b^2)); x (..., n) -> h (..., m)."""
+    xp = _xp(x)
+    c = xp.asarray(centres, dtype=x.dtype)
+    sq = xp.sum((x[..., None, :] - c[:, None]) ** 2, axis=-1)
+    return xp.exp(-sq / (2.0 * width ** 2))
+
+
+def rbf_update(weights, h, s, gamma, dt, sign=-1.0):
+    """Forward-Euler step of the adaptive law W_dot = sign * gamma h s^T (SPEC 3: sign = -1).
+
+    With e = q - q_d and f_hat added to tau (eq. 22), V_dot <= 0 (eq. 25) needs sign = -1; the
+    paper's printed +gamma h s^T belongs to e = q_d - q.
+    """
+    xp = _xp(s)
+    return weights + sign * gamma * dt * xp.einsum("...m,...j->...mj", h, s)
+
+
+# -- the controllers --------------------------------------------------------------------------
+
+class Controller(NamedTuple):
+    """A controller: its pure functions and how its gains are named and made."""
+    name: str
+    gain_names: tuple[str, ...]
+    gains_type: type
+    init: Callable[..., Any]       # init(batch_shape=(), dtype) -> state
+    step: Callable[..., Any]       # step(gains, state, obs, t) -> (tau, state)
+    surface: Callable[..., Any]    # surface(gains, obs) -> s (..., 6)
+
+    def gains(self, values) -> Any:
+        """Gains from a mapping name -> value, or from a (..., D) vector in gain order."""
+        if isinstance(values, dict):
+            return self.gains_type(**{k: values[k] for k in self.gain_names})
+        return self.gains_type(*(values[..., i] for i in range(len(self.gain_names))))
+
+
+def _tsm_controller(name: str, cfg: TSMConfig, dt: float, reaching: Callable) -> Controller:
+    """ALSSA-RBFTSM (novel reaching law) or RBF-FNTSM (multi-power law): eq. 6-22."""
+
+    def surface(gains: TSMGains, obs: Observation):
+        e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
+        return sliding_surface(gains.alpha, gains.beta, cfg.lam, e, edot)
+
+    def init(batch_shape=(), dtype=np.float64, xp=jnp):
+        return RBFState(xp.zeros((*batch_shape, len(cfg.rbf_centres), NUM_JOINTS), dtype=dtype))
+
+    def step(gains: TSMGains, state: RBFState, obs: Observation, t):
+        xp = _xp(obs.q)
+        e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
+        s = sliding_surface(gains.alpha, gains.beta, cfg.lam, e, edot)
+        # eq. 8: nominal equivalent control
+        u_eq = (_matvec(obs.mass, obs.qacc_ref - (gains.alpha * edot
+                                                  + gains.beta * cfg.lam * xp.abs(e) ** (cfg.lam - 1.0) * edot))
+                + obs.bias)
+        u_sw = _matvec(obs.mass, reaching(gains, s, cfg.a1, cfg.a2))   # eq. 13
+        h = rbf_features(xp.concatenate([e, edot], axis=-1), cfg.rbf_centres, cfg.rbf_width)
+        f_hat = xp.einsum("...mj,...m->...j", state.weights, h)         # eq. 16, W_hat before update
+        v = cfg.eps_n * xp.sign(s)                                      # eq. 21
+        tau = u_eq - u_sw + f_hat - v                                   # eq. 22
+        weights = rbf_update(state.weights, h, s, cfg.gamma, dt, cfg.adaptation_sign)
+        return tau, RBFState(weights)
+
+    return Controller(name, GAIN_NAMES[name], TSMGains, init, step, surface)
+
+
+def _gftsm_controller(cfg: GFTSMConfig) -> Controller:
+    """GFTSM baseline (Yu & Man global fast terminal SM), no RBF net, no robust term:
+    s = edot + alpha e + beta |e|^(q0/p0) sgn(e), reaching s_dot = -phi s - gamma |s|^(q/p) sgn(s).
+    The |e|^(q0/p0 - 1) of s_dot is singular at e = 0; |e| is floored at cfg.singularity_guard.
+    """
+    r_surface, r_reach = cfg.q0 / cfg.p0, cfg.q / cfg.p
+
+    def surface(gains: GFTSMGains, obs: Observation):
+        e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
+        return sliding_surface(gains.alpha, gains.beta, r_surface, e, edot)
+
+    def init(batch_shape=(), dtype=np.float64, xp=jnp):
+        return NoState()
+
+    def step(gains: GFTSMGains, state: NoState, obs: Observation, t):
+        xp = _xp(obs.q)
+        e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
+        s = sliding_surface(gains.alpha, gains.beta, r_surface, e, edot)
+        guarded = xp.maximum(xp.abs(e), cfg.singularity_guard) ** (r_surface - 1.0)
+        s_dot = -gains.phi * s - gains.gamma * xp.abs(s) ** r_reach * xp.sign(s)
+        accel = obs.qacc_ref - gains.alpha * edot - gains.beta * r_surface * guarded * edot + s_dot
+        return _matvec(obs.mass, accel) + obs.bias, state
+
+    return Controller("gftsm", GAIN_NAMES["gftsm"], GFTSMGains, init, step, surface)
+
+
+CONTROLLERS: dict[str, Callable[[Config], Controller]] = {
+    "alssa_rbftsm": lambda cfg: _tsm_controller("alssa_rbftsm", cfg.tsm, cfg.sim.dt, novel_reaching),
+    "rbf_fntsm": lambda cfg: _tsm_controller("rbf_fntsm", cfg.tsm, cfg.sim.dt, multipower_reaching),
+    "gftsm": lambda cfg: _gftsm_controller(cfg.gftsm),
+}
+
+
+def make_controller(name: str, cfg: Config) -> Controller:
+    """The controller registered under `name`, built with cfg's fixed constants."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; allowed: {', '.join(CONTROLLERS)}")
+    return CONTROLLERS[name](cfg)
+
+
+def default_gains(name: str, cfg: Config) -> dict[str, float]:
+    """The config's gains for controller `name` (SPEC: the paper's initial gains)."""
+    return dict(getattr(cfg.gains, name))

@@ -1,0 +1,92 @@
+"""The reference peer: the same controller law in numpy stepping MuJoCo C.
+
+Per step, for each of B MjData in lock-step: `mj_step1` (position and velocity stages: M and
+qfrc_bias at the step's start), the numpy controller on the whole batch, qfrc_applied = tau - F -
+tau_d, `mj_step2` (acceleration and Euler integration). This is the validated path the MJX rollout
+is tested against, and the C-loop peer the benchmarks time. Euler only.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from .config import Config
+from .controllers import Observation, default_gains, make_controller
+from .plant import build_mj_model
+from .rollout import Metrics, Task, Trajectory, metrics_from_trajectory
+
+
+def _reference_np(task: Task, t: float):
+    a, w = task.reference_amplitude, task.reference_frequency
+    one = np.ones(6)
+    return a * np.sin(w * t) * one, a * w * np.cos(w * t) * one, -a * w * w * np.sin(w * t) * one
+
+
+def reference_rollout(cfg: Config, controller: str, params=None, *, batch: int = 1,
+                      num_steps: int | None = None, record: bool = True):
+    """Roll out `batch` copies (gains (B, D) or one dict/vector broadcast) with MuJoCo C.
+
+    Returns (Trajectory of (K, B, ...) numpy arrays or None, list of B Metrics).
+    """
+    if cfg.sim.integrator != "euler":
+        raise ValueError("the C reference loop implements sim.integrator = 'euler' only")
+    model = build_mj_model(cfg.plant, cfg.sim)
+    task = Task.from_config(cfg)
+    steps = task.num_steps if num_steps is None else num_steps
+    ctrl = make_controller(controller, cfg)
+    if params is None:
+        params = default_gains(controller, cfg)
+    if isinstance(params, dict):
+        vec = np.array([params[k] for k in ctrl.gain_names], dtype=float)
+    else:
+        vec = np.asarray(params, dtype=float)
+    vec = np.broadcast_to(vec, (batch, len(ctrl.gain_names)))
+    gains = ctrl.gains(vec[:, None, :])   # each gain (B, 1), broadcasting over joints
+    state = ctrl.init((batch,), np.float64, xp=np)
+
+    datas = [mujoco.MjData(model) for _ in range(batch)]
+    for d in datas:
+        d.qpos[:] = cfg.task.initial_position
+        d.qvel[:] = cfg.task.initial_velocity
+    scale = cfg.plant.model_scale
+    fv, fc = cfg.plant.viscous_friction, cfg.plant.coulomb_friction
+    amp, freq = cfg.plant.disturbance_amplitude, cfg.plant.disturbance_frequency
+    mass = np.zeros((batch, 6, 6))
+    bias = np.zeros((batch, 6))
+    q = np.zeros((batch, 6))
+    qvel = np.zeros((batch, 6))
+    rec = {k: np.zeros((steps, batch, 6)) for k in ("q", "qvel", "q_ref", "qvel_ref", "tau", "e", "s")} \
+        if record else None
+    errors = np.zeros((steps, batch, 6))
+    taus = np.zeros((steps, batch, 6))
+    for k in range(steps):
+        t = k * task.dt
+        for b, d in enumerate(datas):
+            mujoco.mj_step1(model, d)
+            mujoco.mj_fullM(model, d, mass[b])
+            bias[b] = d.qfrc_bias
+            q[b] = d.qpos
+            qvel[b] = d.qvel
+        q_ref, qvel_ref, qacc_ref = _reference_np(task, t)
+        obs = Observation(q, qvel, q_ref, qvel_ref, qacc_ref, scale * mass, scale * bias)
+        tau, state = ctrl.step(gains, state, obs, t)
+        applied = tau - (fv * qvel + fc * np.sign(qvel)) - amp * np.sin(freq * t)
+        for b, d in enumerate(datas):
+            d.qfrc_applied[:] = applied[b]
+            mujoco.mj_step2(model, d)
+        errors[k] = q - q_ref
+        taus[k] = tau
+        if record:
+            for name, val in (("q", q), ("qvel", qvel), ("q_ref", q_ref), ("qvel_ref", qvel_ref),
+                              ("tau", tau), ("e", q - q_ref), ("s", ctrl.surface(gains, obs))):
+                rec[name][k] = val
+    steady = min(task.steady_start, steps - 1)
+    metrics = [metrics_from_trajectory(errors[:, b], taus[:, b], steady) for b in range(batch)]
+    traj = Trajectory(np.arange(steps) * task.dt, **rec) if record else None
+    return traj, metrics
+
+
+def metrics_list_to_batch(metrics: list[Metrics]) -> Metrics:
+    """Stack a list of per-rollout Metrics into one batched Metrics of numpy arrays."""
+    return Metrics(*(np.stack([np.asarray(getattr(m, f)) for m in metrics]) for f in Metrics._fields))
