@@ -1,0 +1,130 @@
+"""The closed loop: MJX rollout vs the MuJoCo C reference, physics checks, metrics, batching."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import alssa_jax as aj
+from alssa_jax.config import Config, SimConfig, TSMConfig
+from alssa_jax.reference import metrics_list_to_batch, reference_rollout
+from alssa_jax.rollout import get_engine, metrics_from_trajectory
+
+from conftest import PAPER_INITIAL, PAPER_TUNED
+
+
+@pytest.mark.parametrize("controller", ["alssa_rbftsm", "rbf_fntsm", "gftsm"])
+def test_mjx_rollout_matches_mujoco_c_loop(short_cfg, controller):
+    """Same controller, MuJoCo C + numpy vs MJX + JAX, 0.5 s at 1 kHz, float64.
+
+    Reached: |dq| ~ 1e-16 rad, |dtau| ~ 1e-13 N m. Asserted: 1e-10 rad, 1e-8 N m.
+    """
+    ref, ref_metrics = reference_rollout(short_cfg, controller)
+    traj = aj.simulate(short_cfg, controller)
+    assert traj.q.shape == (500, 6)
+    np.testing.assert_allclose(traj.q, ref.q[:, 0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(traj.qvel, ref.qvel[:, 0], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(traj.tau, ref.tau[:, 0], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(traj.s, ref.s[:, 0], rtol=0, atol=1e-8)
+    m = aj.evaluate(short_cfg, controller, np.asarray([list(short_cfg.gains.__dict__[controller].values())]))
+    assert m.objective[0] == pytest.approx(ref_metrics[0].objective, rel=1e-9)
+    np.testing.assert_allclose(m.steady_max_error[0], ref_metrics[0].steady_max_error, rtol=1e-8)
+
+
+def test_reference_loop_batches_in_lock_step(short_cfg):
+    gains = np.array([PAPER_INITIAL, PAPER_TUNED])
+    cfg = dataclasses.replace(short_cfg, sim=SimConfig(horizon=0.2))
+    _, batched = reference_rollout(cfg, "alssa_rbftsm", gains, batch=2, record=False)
+    _, one = reference_rollout(cfg, "alssa_rbftsm", gains[1], record=False)
+    assert batched[1].objective == pytest.approx(one[0].objective, rel=1e-12)
+    assert batched[0].objective != pytest.approx(batched[1].objective, rel=1e-6)
+
+
+def test_perfect_model_converges_to_discretisation_floor(perfect_cfg):
+    """No model error, friction or disturbance: e decays from 0.05 rad to the 1 kHz floor."""
+    for name in ("alssa_rbftsm", "rbf_fntsm", "gftsm"):
+        traj = aj.simulate(perfect_cfg, name)
+        late = np.abs(traj.e[-1000:]).max()
+        assert np.abs(traj.e[0]).max() == pytest.approx(0.05, abs=1e-12)
+        assert late < 2e-4, (name, late)
+
+
+def _objective_with_sign(sign):
+    cfg = Config(sim=SimConfig(horizon=2.0), tsm=TSMConfig(adaptation_sign=sign))
+    return aj.evaluate(cfg, "alssa_rbftsm", np.array([PAPER_INITIAL])).objective[0]
+
+
+def test_adaptive_law_sign():
+    """SPEC 3: W_dot = -gamma h s^T lowers J against gamma = 0; the printed + sign raises it."""
+    j_minus, j_off, j_plus = (_objective_with_sign(s) for s in (-1.0, 0.0, 1.0))
+    assert j_minus < 0.97 * j_off
+    assert j_plus > j_off
+
+
+def test_unstable_gains_score_inf_without_exception(short_cfg):
+    gains = np.array([PAPER_INITIAL, [-40.0, 0.4, 0.5, 0.5, 0.5, 0.5], [2.0, 0.4, 0.5, 0.5, 0.5, 5000.0]])
+    m = aj.evaluate(short_cfg, "alssa_rbftsm", gains)
+    assert np.isfinite(m.objective[0]) and not m.diverged[0]
+    assert np.all(np.isinf(m.objective[1:])) and np.all(m.diverged[1:])
+    assert np.all(np.isinf(m.steady_max_error[1:]))
+
+
+def test_trajectory_after_divergence_is_nan(short_cfg):
+    traj = aj.simulate(short_cfg, "alssa_rbftsm", [-40.0, 0.4, 0.5, 0.5, 0.5, 0.5])
+    assert np.isnan(traj.q[-1]).all()
+    assert np.isfinite(traj.q[0]).all()
+
+
+def test_metrics_mode_equals_trajectory_mode(short_cfg):
+    for name in ("alssa_rbftsm", "gftsm"):
+        traj = aj.simulate(short_cfg, name)
+        engine = get_engine(short_cfg)
+        expected = metrics_from_trajectory(traj.e, traj.tau, engine.task.steady_start)
+        gains = np.asarray([list(short_cfg.gains.__dict__[name].values())])
+        got = aj.evaluate(short_cfg, name, gains)
+        assert got.objective[0] == pytest.approx(expected.objective, rel=1e-12)
+        for field in ("steady_mean_error", "steady_max_error", "torque_variation", "peak_torque"):
+            np.testing.assert_allclose(getattr(got, field)[0], getattr(expected, field), rtol=1e-10)
+
+
+def test_evaluate_batch_equals_loop_of_single_rollouts(short_cfg):
+    rng = np.random.default_rng(0)
+    gains = rng.uniform(0.1, 3.0, size=(4, 6))
+    batch = aj.evaluate(short_cfg, "alssa_rbftsm", gains)
+    for i in range(4):
+        single = aj.evaluate(short_cfg, "alssa_rbftsm", gains[i:i + 1])
+        assert batch.objective[i] == pytest.approx(single.objective[0], rel=1e-12)
+        np.testing.assert_allclose(batch.peak_torque[i], single.peak_torque[0], rtol=1e-12)
+    ref = metrics_list_to_batch(reference_rollout(short_cfg, "alssa_rbftsm", gains, batch=4, record=False)[1])
+    np.testing.assert_allclose(batch.objective, ref.objective, rtol=1e-9)
+
+
+def test_second_evaluate_with_new_params_does_not_recompile(short_cfg):
+    engine = get_engine(short_cfg)
+    rng = np.random.default_rng(1)
+    aj.evaluate(short_cfg, "rbf_fntsm", rng.uniform(0.1, 3.0, size=(3, 6)))
+    jitted = engine._jit("metrics", "rbf_fntsm")
+    size = jitted._cache_size()
+    with jax.log_compiles(True):
+        for _ in range(2):
+            aj.evaluate(short_cfg, "rbf_fntsm", rng.uniform(0.1, 3.0, size=(3, 6)))
+    assert jitted._cache_size() == size == 1
+
+
+def test_scenarios_vmap(short_cfg):
+    """A batch over scenarios: no disturbance and a perfect model track better than the paper's."""
+    engine = get_engine(short_cfg)
+    base = engine.scenario()
+    scen = jax.tree_util.tree_map(lambda x: np.stack([x, x]), base)
+    scen = scen._replace(disturbance_amplitude=np.array([0.5, 0.0]), model_scale=np.array([0.8, 1.0]))
+    m = engine.evaluate("alssa_rbftsm", np.array([PAPER_INITIAL, PAPER_INITIAL]), scen)
+    assert m.objective[1] < m.objective[0]
+
+
+def test_float32_close_to_float64(short_cfg):
+    cfg32 = dataclasses.replace(short_cfg, sim=SimConfig(horizon=0.5, precision="float32"))
+    m32 = aj.evaluate(cfg32, "alssa_rbftsm", np.array([PAPER_TUNED]))
+    m64 = aj.evaluate(short_cfg, "alssa_rbftsm", np.array([PAPER_TUNED]))
+    assert m32.objective.dtype == np.float32
+    assert m32.objective[0] == pytest.approx(m64.objective[0], rel=1e-4)
