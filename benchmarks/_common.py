@@ -1,0 +1,57 @@
+"""Shared helpers for the benchmark scripts: environment record, JSON output, tables."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def environment() -> dict:
+    import jax
+    import mujoco
+
+    dev = jax.devices()[0]
+    return {
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "num_devices": jax.device_count(),
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "python": sys.version.split()[0],
+        "jax": jax.__version__,
+        "mujoco": mujoco.__version__,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+
+
+def write_record(name: str, record: dict, out_dir: str | None = None) -> Path:
+    """Write record as JSON to benchmarks/results/<name>-<device>.json (and $OUT if set)."""
+    dev = record["env"]["device"].split(":")[0]
+    targets = [Path(out_dir) if out_dir else RESULTS]
+    if os.environ.get("OUT"):
+        targets.append(Path(os.environ["OUT"]))
+    path = None
+    for d in targets:
+        d.mkdir(parents=True, exist_ok=True)
+        path = d / f"{name}-{dev}.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2, default=float))
+        tmp.replace(path)
+    return path
+
+
+def table(rows: list[dict], cols: list[str]) -> str:
+    """A markdown table of rows (dicts) with the given columns."""
+    def fmt(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)

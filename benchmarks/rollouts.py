@@ -1,0 +1,91 @@
+"""Batched rollout throughput: arm-steps/s and compile seconds against batch size.
+
+    python benchmarks/rollouts.py [--horizon 1.0] [--batches 1,30,256,2048,16384,65536]
+        [--precision float32,float64] [--unroll 1] [--controller alssa_rbftsm]
+
+One arm-step = one arm advanced by one 1 ms physics step with the controller in the loop.
+Runs on whatever device JAX sees; writes benchmarks/results/rollouts-<platform>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import alssa_jax  # noqa: E402  (XLA flags before JAX starts)
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from alssa_jax.config import Config, SimConfig  # noqa: E402
+from alssa_jax.rollout import Engine  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import environment, table, write_record  # noqa: E402
+
+
+def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
+    engine = Engine(cfg)
+    rng = np.random.default_rng(0)
+    gains = rng.uniform(0.5, 2.5, size=(batch, len(engine.controllers[controller].gain_names)))
+    fn = engine._jit("metrics", controller)
+    scen = jax.tree_util.tree_map(lambda x: np.broadcast_to(np.asarray(x), (batch, *np.shape(x))),
+                                  engine.scenario())
+    g = engine.gains(controller, gains)
+    t0 = time.perf_counter()
+    compiled = fn.lower(g, scen).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(g, scen))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = compiled(g, scen)
+        jax.block_until_ready(out)
+        times.append(time.perf_counter() - t0)
+    run_s = float(np.median(times))
+    steps = batch * cfg.sim.num_steps
+    return {"batch": batch, "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,
+            "horizon_s": cfg.sim.horizon, "compile_s": compile_s, "run_s": run_s,
+            "arm_steps_per_s": steps / run_s, "us_per_step": 1e6 * run_s / cfg.sim.num_steps,
+            "finite": int(np.isfinite(np.asarray(out.objective)).sum())}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--horizon", type=float, default=1.0)
+    ap.add_argument("--batches", default="1,30,256,2048,16384,65536")
+    ap.add_argument("--precision", default="float32,float64")
+    ap.add_argument("--unroll", default="1")
+    ap.add_argument("--controller", default="alssa_rbftsm")
+    ap.add_argument("--max-seconds", type=float, default=120.0,
+                    help="skip larger batches once one run takes longer than this")
+    ap.add_argument("--tag", default="")
+    args = ap.parse_args(argv)
+    rows = []
+    for prec in args.precision.split(","):
+        for unroll in (int(u) for u in args.unroll.split(",")):
+            for batch in (int(b) for b in args.batches.split(",")):
+                cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll))
+                try:
+                    row = measure(cfg, args.controller, batch)
+                except Exception as exc:  # out of memory, typically
+                    row = {"batch": batch, "precision": prec, "unroll": unroll, "error": type(exc).__name__}
+                    print(f"batch {batch} {prec}: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
+                    rows.append(row)
+                    break
+                rows.append(row)
+                print(row, flush=True)
+                if row["run_s"] > args.max_seconds:
+                    break
+    record = {"env": environment(), "controller": args.controller, "rows": rows}
+    path = write_record("rollouts" + (f"-{args.tag}" if args.tag else ""), record)
+    print(table(rows, ["batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
