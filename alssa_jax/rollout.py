@@ -212,6 +212,7 @@ class Engine:
         self.task = Task.from_config(cfg)
         self.controllers = {name: make_controller(name, cfg) for name in CONTROLLERS}
         self._jitted: dict[tuple[str, str], Any] = {}
+        self.cache: dict[tuple, Any] = {}   # compiled searches (see search.compiled_search)
 
     def activate(self) -> None:
         """Re-assert this engine's precision (x64 is process-global in JAX)."""

@@ -310,6 +310,7 @@ def test_init_and_bounds_hold(name):
     assert np.all(np.isinf(np.asarray(st0.fitness))) and np.isinf(float(st0.best_fitness))
     far = lambda x: jnp.sum((x - 10.0) ** 2, axis=-1)
     state, best, food, cands = _loop(s, far, jax.random.PRNGKey(0), lo, hi, p)
+    np.testing.assert_array_equal(cands[0], np.asarray(st0.positions))  # t = 0: initial swarm first
     assert int(state.iteration) == T
     assert np.all(cands >= np.asarray(lo)) and np.all(cands <= np.asarray(hi))
     assert np.all(food >= np.asarray(lo)) and np.all(food <= np.asarray(hi))
