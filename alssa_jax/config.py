@@ -114,6 +114,7 @@ class SearchConfig:
     b0: float = 0.75
     k0: float = 0.2
     progress_every: int = 10          # iterations between progress-bar updates
+    devices: int = 1                  # shard the rollout batch over this many devices (0: all)
 
 
 @dataclass(frozen=True)
@@ -262,6 +263,8 @@ def validate(cfg: Config) -> Config:
         for n in names:
             if n not in OPTIMIZER_NAMES:
                 raise ConfigError(f"{key}: allowed {', '.join(OPTIMIZER_NAMES)}; got {n!r}")
+    if se.devices < 0:
+        raise ConfigError(f"search.devices: must be >= 0 (0 = all devices), got {se.devices}")
     for key in ("population", "iterations", "runs", "progress_every"):
         if getattr(se, key) < 1:
             raise ConfigError(f"search.{key}: must be >= 1, got {getattr(se, key)}")
@@ -306,9 +309,14 @@ def from_dict(data: dict, base_dir: Path | None = None, source: str = "") -> Con
         if not model.is_absolute():
             model = (base_dir / model).resolve()
         sections["plant"] = dataclasses.replace(sections["plant"], model=str(model))
-    if "search" in sections and "controller" in data["search"] and "lower" not in data["search"]:
-        dim = len(GAIN_NAMES[sections["search"].controller]) if sections["search"].controller in GAIN_NAMES else 6
-        sections["search"] = dataclasses.replace(sections["search"], lower=(0.1,) * dim, upper=(3.0,) * dim)
+    if "search" in sections and sections["search"].controller in GAIN_NAMES:
+        # default bounds follow the searched controller's number of gains
+        dim = len(GAIN_NAMES[sections["search"].controller])
+        given = data["search"]
+        sections["search"] = dataclasses.replace(
+            sections["search"],
+            lower=sections["search"].lower if "lower" in given else (0.1,) * dim,
+            upper=sections["search"].upper if "upper" in given else (3.0,) * dim)
     return validate(Config(**sections, source=source))
 
 

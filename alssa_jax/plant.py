@@ -7,6 +7,8 @@ forces computed here in JAX (qfrc_applied = tau - F - tau_d), not as MJCF dampin
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -14,8 +16,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
-from mujoco.mjx._src import smooth
+
+with contextlib.redirect_stdout(io.StringIO()):  # MJX prints "Failed to import warp" without it
+    from mujoco import mjx
+    from mujoco.mjx._src import smooth
 
 from .config import Config, PlantConfig, SimConfig
 

@@ -49,7 +49,7 @@ def strategy_params(cfg: Config, name: str):
 class Progress:
     """A one-line progress bar fed from inside the compiled loop (host side)."""
 
-    def __init__(self, total: int, label: str = "", stream=sys.stderr, enabled: bool = True):
+    def __init__(self, total: int, label: str = "", stream=None, enabled: bool = True):
         self.total, self.label, self.stream, self.enabled = total, label, stream, enabled
         self.start: float | None = None
         self.calls = 0
@@ -68,11 +68,12 @@ class Progress:
         filled = int(width * it / self.total)
         bar = "#" * filled + "-" * (width - filled)
         eta_s = time.strftime("%M:%S", time.gmtime(eta)) if np.isfinite(eta) else "--:--"
-        self.stream.write(f"\r{self.label}[{bar}] {it}/{self.total}  best J {float(best):.4e}  "
+        stream = self.stream or sys.stderr
+        stream.write(f"\r{self.label}[{bar}] {it}/{self.total}  best J {float(best):.4e}  "
                           f"{rate:6.1f} it/s  ETA {eta_s} ")
         if it >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
+            stream.write("\n")
+        stream.flush()
 
 
 def make_search(engine: Engine, controller: str, optimizer: str, num_runs: int,

@@ -1,0 +1,454 @@
+"""A fusion-friendly dynamics backend for the serial 6-hinge chain (same M(q) and bias as MJX).
+
+MJX's `smooth.kinematics/crb/rne` is a long chain of small kernels (gathers, batched gemms,
+a Cholesky custom call), so on a GPU a step is latency-bound. Here the same quantities are written
+as straight-line scalar arithmetic: 3-vectors are tuples of 3 scalars, 3x3 matrices tuples of 3
+rows of 3, the 6 bodies are a Python loop unrolled at trace time, and every model constant is a
+Python float baked into the graph. Under `jax.vmap` each scalar becomes a (B,) array, so the whole
+step is elementwise and XLA fuses it into very few kernels (no dot_general, gather or custom call).
+
+Constants are folded at trace time: a product with a constant 0 vanishes, with 1 passes through,
+so the sparse joint axes and identity body quaternions of the IRB120 cost nothing.
+
+Public API
+----------
+ChainModel.from_mj_model(m)            the chain's constants, from a compiled MuJoCo model
+chain_dynamics(model, q, qvel)         -> Dynamics(mass (6, 6), bias (6,)), like plant.dynamics
+solve_spd(mass, rhs)                   M x = rhs by an unrolled LDL^T (elementwise only)
+chain_acceleration(model, q, qvel, qfrc)  M^-1 (qfrc - bias), without assembling M
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import reduce
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from .plant import Dynamics
+
+NBODY = 6
+
+# --------------------------------------------------------------------------------------------
+# Scalar arithmetic with trace-time constant folding. A "scalar" is either a Python float (a
+# model constant, folded here) or a jnp value (traced). Traced values are only ever combined
+# with Python floats, so they keep their own precision (float32 stays float32).
+# --------------------------------------------------------------------------------------------
+
+
+def _const(x) -> bool:
+    return isinstance(x, (int, float))
+
+
+def _mul(a, b):
+    if _const(a) and _const(b):
+        return float(a) * float(b)
+    if _const(b):
+        a, b = b, a
+    if _const(a):
+        if a == 0.0:
+            return 0.0
+        if a == 1.0:
+            return b
+        if a == -1.0:
+            return -b
+        return b * float(a)
+    return a * b
+
+
+def _add(a, b):
+    if _const(a) and _const(b):
+        return float(a) + float(b)
+    if _const(a) and a == 0.0:
+        return b
+    if _const(b) and b == 0.0:
+        return a
+    return a + b
+
+
+def _neg(a):
+    return -float(a) if _const(a) else -a
+
+
+def _sub(a, b):
+    if _const(b) and b == 0.0:
+        return a
+    if _const(a) and a == 0.0:
+        return _neg(b)
+    if _const(a) and _const(b):
+        return float(a) - float(b)
+    return a - b
+
+
+def _sum(*terms):
+    return reduce(_add, terms, 0.0)
+
+
+def _dot(a, b):
+    return _sum(*(_mul(x, y) for x, y in zip(a, b)))
+
+
+def _vadd(a, b):
+    return tuple(_add(x, y) for x, y in zip(a, b))
+
+
+def _vsub(a, b):
+    return tuple(_sub(x, y) for x, y in zip(a, b))
+
+
+def _vscale(s, a):
+    return tuple(_mul(s, x) for x in a)
+
+
+def _cross(a, b):
+    return (_sub(_mul(a[1], b[2]), _mul(a[2], b[1])),
+            _sub(_mul(a[2], b[0]), _mul(a[0], b[2])),
+            _sub(_mul(a[0], b[1]), _mul(a[1], b[0])))
+
+
+def _matvec(R, v):
+    return tuple(_dot(row, v) for row in R)
+
+
+def _matTvec(R, v):
+    return tuple(_dot((R[0][k], R[1][k], R[2][k]), v) for k in range(3))
+
+
+def _matmul(A, B):
+    return tuple(tuple(_dot(A[a], (B[0][b], B[1][b], B[2][b])) for b in range(3))
+                 for a in range(3))
+
+
+def _symvec(S, v):
+    """S v for a symmetric 3x3 S stored as (xx, yy, zz, xy, xz, yz)."""
+    xx, yy, zz, xy, xz, yz = S
+    return (_sum(_mul(xx, v[0]), _mul(xy, v[1]), _mul(xz, v[2])),
+            _sum(_mul(xy, v[0]), _mul(yy, v[1]), _mul(yz, v[2])),
+            _sum(_mul(xz, v[0]), _mul(yz, v[1]), _mul(zz, v[2])))
+
+
+def _rotate_sym(R, S):
+    """R S R^T (S, result symmetric, stored as (xx, yy, zz, xy, xz, yz))."""
+    xx, yy, zz, xy, xz, yz = S
+    full = ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+    W = _matmul(R, full)
+    def e(a, b):
+        return _dot(W[a], R[b])
+    return (e(0, 0), e(1, 1), e(2, 2), e(0, 1), e(0, 2), e(1, 2))
+
+
+def _rot_axis_angle(axis, c, s):
+    """Rotation by angle (cos c, sin s) about a constant unit axis: c I + s [a]x + (1-c) a a^T.
+
+    Written as a a^T + c (I - a a^T) + s [a]x so that the entries of a coordinate axis fold to
+    exact constants (1 on the axis, 0 off it).
+    """
+    ax = tuple(float(x) for x in axis)
+    skew = ((0.0, -ax[2], ax[1]), (ax[2], 0.0, -ax[0]), (-ax[1], ax[0], 0.0))
+    rows = []
+    for a in range(3):
+        row = []
+        for b in range(3):
+            aa = ax[a] * ax[b]
+            eye = 1.0 if a == b else 0.0
+            row.append(_sum(aa, _mul(eye - aa, c), _mul(skew[a][b], s)))
+        rows.append(tuple(row))
+    return tuple(rows)
+
+
+_EYE3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------------------------
+
+
+def _quat_to_mat(q) -> np.ndarray:
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _floats(a) -> tuple:
+    a = np.asarray(a, np.float64)
+    if a.ndim == 0:
+        return float(a)
+    return tuple(_floats(x) for x in a)
+
+
+@dataclass(frozen=True)
+class ChainModel:
+    """Constants of a serial chain of 6 hinge bodies, all Python floats (hashable, static).
+
+    Per body i (0-based; MuJoCo body i + 1), in the parent's frame unless noted:
+    pos (3), rot = R(body_quat) (3x3), axis = jnt_axis in the body frame (3), qpos0 (hinge
+    reference angle), mass, ipos (CoM in the body frame, 3), inertia (body-frame rotational
+    inertia about the CoM, R(iquat) diag(body_inertia) R(iquat)^T, stored (xx, yy, zz, xy, xz,
+    yz)), armature. gravity (3) is opt.gravity, or zero if gravity is disabled.
+
+    Registered as a pytree with no leaves, so it can ride through jit/vmap/tree_map and its
+    constants always stay compile-time literals.
+    """
+    pos: tuple
+    rot: tuple
+    axis: tuple
+    qpos0: tuple
+    mass: tuple
+    ipos: tuple
+    inertia: tuple
+    armature: tuple
+    gravity: tuple
+
+    @classmethod
+    def from_mj_model(cls, m: mujoco.MjModel) -> "ChainModel":
+        """Read the chain from a compiled model; ValueError if it is not a serial 6-hinge chain."""
+        def need(cond, what):
+            if not cond:
+                raise ValueError(f"ChainModel: expected a serial chain of {NBODY} hinge bodies: {what}")
+
+        need(m.nbody == NBODY + 1, f"nbody={m.nbody} (want {NBODY + 1} incl. world)")
+        need(m.njnt == NBODY and m.nq == NBODY and m.nv == NBODY,
+             f"njnt={m.njnt}, nq={m.nq}, nv={m.nv}")
+        need(np.all(m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE), f"jnt_type={m.jnt_type}")
+        for i in range(1, NBODY + 1):
+            need(m.body_parentid[i] == i - 1, f"body {i} has parent {m.body_parentid[i]}")
+            need(m.body_jntnum[i] == 1, f"body {i} has {m.body_jntnum[i]} joints")
+            j = m.body_jntadr[i]
+            need(j == i - 1 and m.jnt_bodyid[j] == i, f"body {i} joint index {j}")
+            need(m.jnt_qposadr[j] == j and m.jnt_dofadr[j] == j, f"joint {j} qpos/dof address")
+            need(np.all(m.jnt_pos[j] == 0.0), f"joint {j} pos={m.jnt_pos[j]} (must be the body origin)")
+        need(m.body_mass[0] == 0.0, "world body has mass")
+        if hasattr(m, "body_gravcomp"):
+            need(np.all(m.body_gravcomp == 0.0), "gravity compensation is not supported")
+
+        sl = slice(1, NBODY + 1)
+        # MuJoCo's kinematics honours the compiler's body_sameframe flag: for BODY the inertial
+        # frame is the body frame (ipos, iquat ignored), for BODYROT only iquat is ignored.
+        same = np.asarray(getattr(m, "body_sameframe", np.zeros(m.nbody, int)))
+        ipos = np.array(m.body_ipos[sl], np.float64)
+        inertia = []
+        for i in range(1, NBODY + 1):
+            iquat = m.body_iquat[i]
+            if int(same[i]) in (int(mujoco.mjtSameFrame.mjSAMEFRAME_BODY),
+                                int(mujoco.mjtSameFrame.mjSAMEFRAME_BODYROT)):
+                iquat = np.array([1.0, 0.0, 0.0, 0.0])
+            if int(same[i]) == int(mujoco.mjtSameFrame.mjSAMEFRAME_BODY):
+                ipos[i - 1] = 0.0
+            Ri = _quat_to_mat(iquat)
+            I = Ri @ np.diag(m.body_inertia[i]) @ Ri.T
+            I = 0.5 * (I + I.T)
+            inertia.append([I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]])
+        axis = np.asarray(m.jnt_axis, np.float64)
+        axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+        gravity = np.asarray(m.opt.gravity, np.float64)
+        if m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+            gravity = np.zeros(3)
+        return cls(
+            pos=_floats(m.body_pos[sl]),
+            rot=_floats([_quat_to_mat(qt) for qt in m.body_quat[sl]]),
+            axis=_floats(axis),
+            qpos0=_floats(m.qpos0),
+            mass=_floats(m.body_mass[sl]),
+            ipos=_floats(ipos),
+            inertia=_floats(inertia),
+            armature=_floats(m.dof_armature),
+            gravity=_floats(gravity),
+        )
+
+
+jax.tree_util.register_pytree_node(ChainModel, lambda mdl: ((), mdl), lambda mdl, _: mdl)
+
+
+# --------------------------------------------------------------------------------------------
+# Dynamics on scalars
+# --------------------------------------------------------------------------------------------
+
+
+def _barrier(tree, on=True):
+    """lax.optimization_barrier over the traced scalars of tree (constants pass through)."""
+    if not on:
+        return tree
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    idx = [i for i, x in enumerate(leaves) if not _const(x)]
+    if not idx:
+        return tree
+    out = jax.lax.optimization_barrier([leaves[i] for i in idx])
+    for i, x in zip(idx, out):
+        leaves[i] = x
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+BARRIERS = frozenset()
+
+
+def _dynamics_scalars(model: ChainModel, qs, vs, barriers=None):
+    """(M as a 6x6 nested tuple, bias as a 6-tuple) from per-joint scalars qs, vs."""
+    n = NBODY
+    barriers = BARRIERS if barriers is None else barriers
+    angles = [_sub(qs[i], model.qpos0[i]) for i in range(n)]
+    trig = _barrier([(jnp.cos(a), jnp.sin(a)) for a in angles], "trig" in barriers)
+    # ---- forward kinematics (world frame)
+    R_prev, p_prev = _EYE3, _ZERO3
+    p, z, R, d, c, Iw = [], [], [], [], [], []
+    for i in range(n):
+        di = _matvec(R_prev, model.pos[i])            # p_i - p_{i-1}
+        pi = _vadd(p_prev, di)
+        Rq = _matmul(R_prev, model.rot[i])            # frame before the hinge rotation
+        zi = _matvec(Rq, model.axis[i])               # world joint axis
+        Ri = _matmul(Rq, _rot_axis_angle(model.axis[i], *trig[i]))
+        ci = _vadd(pi, _matvec(Ri, model.ipos[i]))
+        Iw.append(_rotate_sym(Ri, model.inertia[i]))
+        p.append(pi); z.append(zi); R.append(Ri); d.append(di); c.append(ci)
+        R_prev, p_prev = Ri, pi
+    if "fk" in barriers:
+        p, z, R, d, c, Iw = _barrier((p, z, R, d, c, Iw))
+
+    # ---- M(q): composite rigid bodies, spatial inertias about the world origin
+    # body: mass m, first moment h = m c, J = I_c + m (|c|^2 I - c c^T)
+    comp_m, comp_h, comp_J = [None] * n, [None] * n, [None] * n
+    acc_m, acc_h, acc_J = 0.0, _ZERO3, (0.0,) * 6
+    for i in reversed(range(n)):
+        mi, ci = model.mass[i], c[i]
+        cx, cy, cz = ci
+        cxx, cyy, czz = _mul(cx, cx), _mul(cy, cy), _mul(cz, cz)
+        par = (_add(cyy, czz), _add(cxx, czz), _add(cxx, cyy),
+               _neg(_mul(cx, cy)), _neg(_mul(cx, cz)), _neg(_mul(cy, cz)))
+        Ji = tuple(_add(a, _mul(mi, b)) for a, b in zip(Iw[i], par))
+        acc_m = acc_m + mi
+        acc_h = _vadd(acc_h, _vscale(mi, ci))
+        acc_J = tuple(_add(a, b) for a, b in zip(acc_J, Ji))
+        comp_m[i], comp_h[i], comp_J[i] = acc_m, acc_h, acc_J
+    v = [_cross(p[j], z[j]) for j in range(n)]        # linear part of the joint motion at the origin
+    M = [[None] * n for _ in range(n)]
+    for k in range(n):
+        h = comp_h[k]
+        H = _vadd(_symvec(comp_J[k], z[k]), _cross(h, v[k]))       # angular momentum about origin
+        L = _vadd(_vscale(comp_m[k], v[k]), _cross(z[k], h))       # linear momentum
+        for j in range(k + 1):
+            M[j][k] = _add(_dot(z[j], H), _dot(v[j], L))
+        M[k][k] = _add(M[k][k], model.armature[k])
+        for j in range(k):
+            M[k][j] = M[j][k]
+    if "mass" in barriers:
+        M = _barrier(M)
+
+    # ---- bias = C qdot + G: recursive Newton-Euler, qddot = 0, base acceleration = -gravity
+    w_prev, al_prev, a_prev = _ZERO3, _ZERO3, tuple(-g for g in model.gravity)
+    F, N = [], []
+    for i in range(n):
+        # origin acceleration of body i, carried along the rigid link from p_{i-1}
+        a_i = _vadd(a_prev, _vadd(_cross(al_prev, d[i]), _cross(w_prev, _cross(w_prev, d[i]))))
+        wz = _vscale(vs[i], z[i])
+        w_i = _vadd(w_prev, wz)
+        al_i = _vadd(al_prev, _cross(w_prev, wz))
+        r = _vsub(c[i], p[i])
+        a_c = _vadd(a_i, _vadd(_cross(al_i, r), _cross(w_i, _cross(w_i, r))))
+        F.append(_vscale(model.mass[i], a_c))
+        N.append(_vadd(_symvec(Iw[i], al_i), _cross(w_i, _symvec(Iw[i], w_i))))
+        w_prev, al_prev, a_prev = w_i, al_i, a_i
+    if "rnea" in barriers:
+        F, N = _barrier((F, N))
+    f_next, n_next = _ZERO3, _ZERO3
+    bias = [None] * n
+    for i in reversed(range(n)):
+        r = _vsub(c[i], p[i])
+        n_i = _vadd(_vadd(N[i], _cross(r, F[i])), n_next)
+        if i + 1 < n:
+            n_i = _vadd(n_i, _cross(d[i + 1], f_next))
+        f_i = _vadd(F[i], f_next)
+        bias[i] = _dot(z[i], n_i)
+        f_next, n_next = f_i, n_i
+    return M, bias
+
+
+def _ldlt_factor(A, n):
+    """Unit-lower L and 1/D with A = L D L^T (only A[i][j], i >= j, read)."""
+    L = [[None] * n for _ in range(n)]
+    E = [[None] * n for _ in range(n)]           # E_ij = L_ij D_j
+    dinv = [None] * n
+    for j in range(n):
+        Dj = _sub(A[j][j], _sum(*(_mul(E[j][k], L[j][k]) for k in range(j))))
+        dinv[j] = 1.0 / Dj
+        for i in range(j + 1, n):
+            E[i][j] = _sub(A[i][j], _sum(*(_mul(E[i][k], L[j][k]) for k in range(j))))
+            L[i][j] = _mul(E[i][j], dinv[j])
+    return L, dinv
+
+
+def _substitute(L, dinv, b):
+    n = len(b)
+    y = [None] * n
+    for i in range(n):
+        y[i] = _sub(b[i], _sum(*(_mul(L[i][k], y[k]) for k in range(i))))
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = _sub(_mul(y[i], dinv[i]), _sum(*(_mul(L[k][i], x[k]) for k in range(i + 1, n))))
+    return x
+
+
+def _solve_scalars(A, b):
+    L, dinv = _ldlt_factor(A, len(b))
+    return _substitute(L, dinv, b)
+
+
+# --------------------------------------------------------------------------------------------
+# Array entry points
+# --------------------------------------------------------------------------------------------
+
+
+def _as_float(x):
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return x
+
+
+def _stack(items, like):
+    """jnp.stack on the last axis; folded constants are broadcast to like's shape/dtype."""
+    return jnp.stack([jnp.full(like.shape, x, like.dtype) if _const(x) else x for x in items], axis=-1)
+
+
+def chain_dynamics(model: ChainModel, q, qvel) -> Dynamics:
+    """M(q) (6, 6), armature included, and bias = C(q, qdot) qdot + G(q) (6,), like plant.dynamics.
+
+    q, qvel: (..., 6) (the caller normally vmaps over a batch; leading axes also work, as
+    everything is elementwise).
+    """
+    q, qvel = _as_float(q), _as_float(qvel)
+    like = (q[..., 0] + qvel[..., 0]) * 0.0
+    qs = [q[..., i] for i in range(NBODY)]
+    vs = [qvel[..., i] for i in range(NBODY)]
+    M, bias = _dynamics_scalars(model, qs, vs)
+    mass = jnp.stack([_stack(row, like) for row in M], axis=-2)
+    return Dynamics(mass, _stack(bias, like))
+
+
+def solve_spd(mass, rhs):
+    """x with mass x = rhs, mass (..., 6, 6) SPD, rhs (..., 6): unrolled LDL^T, elementwise only.
+
+    Only the lower triangle of mass is read.
+    """
+    mass, rhs = _as_float(mass), _as_float(rhs)
+    n = rhs.shape[-1]
+    A = [[mass[..., i, j] if i >= j else None for j in range(n)] for i in range(n)]
+    x = _solve_scalars(A, [rhs[..., i] for i in range(n)])
+    return jnp.stack(x, axis=-1)
+
+
+def chain_acceleration(model: ChainModel, q, qvel, qfrc):
+    """qacc = M(q)^-1 (qfrc - bias), straight from the scalars (M is never assembled)."""
+    q, qvel, qfrc = _as_float(q), _as_float(qvel), _as_float(qfrc)
+    like = (q[..., 0] + qvel[..., 0] + qfrc[..., 0]) * 0.0
+    M, bias = _dynamics_scalars(model, [q[..., i] for i in range(NBODY)],
+                                [qvel[..., i] for i in range(NBODY)])
+    rhs = [_sub(qfrc[..., i], bias[i]) for i in range(NBODY)]
+    x = _solve_scalars(M, rhs)
+    return _stack(x, like)

@@ -1,0 +1,158 @@
+"""The paper's report: Tables 3-4 beside the paper's values, Figures 2-6, the convergence curve."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .rollout import Metrics, Trajectory
+
+LABELS = {"gftsm": "GFTSM", "rbf_fntsm": "RBF-FNTSM", "alssa_rbftsm": "ALSSA-RBFTSM"}
+
+# The paper's Tables 3 and 4 (rad), per joint 1..6.
+PAPER_TABLE3 = {
+    "gftsm": [1.75e-3, 1.83e-3, 2.38e-3, 1.68e-3, 2.79e-3, 2.49e-3],
+    "rbf_fntsm": [1.31e-4, 4.10e-4, 1.53e-4, 9.02e-4, 6.03e-4, 9.10e-4],
+    "alssa_rbftsm": [4.13e-5, 6.48e-5, 2.19e-5, 1.57e-4, 1.07e-4, 1.16e-4],
+}
+PAPER_TABLE4 = {
+    "gftsm": [3.65e-3, 4.43e-3, 4.84e-3, 3.33e-3, 4.42e-3, 5.65e-3],
+    "rbf_fntsm": [8.07e-4, 1.50e-3, 9.98e-4, 2.16e-3, 2.12e-3, 2.33e-3],
+    "alssa_rbftsm": [1.66e-4, 2.21e-4, 1.45e-4, 4.49e-4, 3.22e-4, 9.12e-4],
+}
+
+
+def label(name: str) -> str:
+    base, _, tag = name.partition(":")
+    return LABELS.get(base, base) + (f" ({tag})" if tag else "")
+
+
+def _reduction(ours, base) -> list[str]:
+    out = []
+    for o, b in zip(ours, base):
+        out.append("n/a" if not (np.isfinite(o) and np.isfinite(b) and b > 0) else f"{100 * (1 - o / b):.1f}%")
+    return out
+
+
+def steady_state_table(title: str, field: str, metrics: dict[str, Metrics], tuned: str,
+                       paper: dict[str, list[float]]) -> str:
+    """One of Tables 3/4: per joint, our controllers and reductions, then the paper's."""
+    names = list(metrics)
+    baselines = [n for n in names if n != tuned]
+    ours = {n: np.asarray(getattr(metrics[n], field), dtype=float) for n in names}
+    paper_cols = [n for n in ("gftsm", "rbf_fntsm", "alssa_rbftsm") if n in paper]
+    head = (["Joint"] + [label(n) for n in names]
+            + [f"vs {label(b)}" for b in baselines]
+            + [f"paper {label(n)}" for n in paper_cols]
+            + [f"paper vs {label(b)}" for b in ("gftsm", "rbf_fntsm")])
+    red = {b: _reduction(ours[tuned], ours[b]) for b in baselines}
+    pred = {b: _reduction(paper["alssa_rbftsm"], paper[b]) for b in ("gftsm", "rbf_fntsm")}
+    lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for j in range(6):
+        row = [f"Joint {j + 1}"] + [f"{ours[n][j]:.3g}" for n in names]
+        row += [red[b][j] for b in baselines]
+        row += [f"{paper[n][j]:.3g}" for n in paper_cols]
+        row += [pred[b][j] for b in ("gftsm", "rbf_fntsm")]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def metrics_table(metrics: dict[str, Metrics]) -> str:
+    """Every SPEC 4 metric per controller (J, and per-joint vectors shown as mean/max)."""
+    head = ["controller", "J (rad)", r"steady mean \|e\| (max over joints)", r"steady max \|e\|",
+            "torque TV (N m, sum over joints)", r"peak \|tau\| (N m)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for n, m in metrics.items():
+        lines.append(f"| {label(n)} | {float(m.objective):.4g} | {np.max(m.steady_mean_error):.3g} | "
+                     f"{np.max(m.steady_max_error):.3g} | {np.sum(m.torque_variation):.4g} | "
+                     f"{np.max(m.peak_torque):.3g} |")
+    return "\n".join(lines)
+
+
+def tables_markdown(metrics: dict[str, Metrics], tuned: str, horizon: float, gains: dict) -> str:
+    gain_s = ", ".join(f"{k} = {v:.4g}" for k, v in gains.items())
+    parts = [
+        "# Steady-state tracking errors", "",
+        f"Horizon {horizon:g} s; steady-state window = second half. Ours: this run "
+        f"({label(tuned)} with the tuned gains {gain_s}; baselines at the config's gains). "
+        "Paper: Duan et al. 2023, Tables 3-4. Reductions are 1 - tuned/baseline.", "",
+        steady_state_table("Table 3: position tracking average steady-state error (rad)",
+                           "steady_mean_error", metrics, tuned, PAPER_TABLE3), "",
+        steady_state_table("Table 4: position tracking maximum steady-state error (rad)",
+                           "steady_max_error", metrics, tuned, PAPER_TABLE4), "",
+        "### All metrics (SPEC 4)", "", metrics_table(metrics), "",
+    ]
+    return "\n".join(parts)
+
+
+def optimizer_comparison(rows: list[dict]) -> str:
+    """rows: {optimizer, runs, final_mean, final_std, iters_mean, iters_std, best}."""
+    head = ["optimizer", "runs", "final J mean ± std", "best J", "iterations to within 1% (mean ± std)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append(f"| {r['optimizer']} | {r['runs']} | {r['final_mean']:.4g} ± {r['final_std']:.2g} | "
+                     f"{r['best']:.4g} | {r['iters_mean']:.1f} ± {r['iters_std']:.1f} |")
+    return "\n".join(lines)
+
+
+# -- figures ------------------------------------------------------------------------------------
+
+FIGURES = {
+    "torques.png": ("Control torques (Figure 2)", "tau", "torque (N m)"),
+    "position.png": ("Position tracking (Figure 3)", "q", "q (rad)"),
+    "position_error.png": ("Position tracking error (Figure 4)", "e", "e (rad)"),
+    "velocity.png": ("Velocity tracking (Figure 5)", "qvel", "qdot (rad/s)"),
+    "velocity_error.png": ("Velocity tracking error (Figure 6)", "edot", "edot (rad/s)"),
+}
+
+
+def _series(traj: Trajectory, key: str) -> np.ndarray:
+    if key == "edot":
+        return traj.qvel - traj.qvel_ref
+    return getattr(traj, key)
+
+
+def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None, out: Path) -> list[str]:
+    """Figures 2-6 (6 joints each) and convergence.png into out; returns the file names."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for fname, (title, key, ylabel) in FIGURES.items():
+        fig, axes = plt.subplots(3, 2, figsize=(11, 8.5), sharex=True)
+        for j, ax in enumerate(axes.flat):
+            if key in ("q", "qvel"):
+                ref = next(iter(trajs.values()))
+                ax.plot(ref.t, ref.q_ref[:, j] if key == "q" else ref.qvel_ref[:, j], "k--", lw=1.2,
+                        label="reference")
+            for name, tr in trajs.items():
+                ax.plot(tr.t, _series(tr, key)[:, j], lw=0.9, label=label(name))
+            ax.set_title(f"({'abcdef'[j]}) Joint {j + 1}", fontsize=9)
+            ax.set_ylabel(ylabel, fontsize=8)
+            ax.grid(alpha=0.3)
+        for ax in axes[-1]:
+            ax.set_xlabel("t (s)")
+        axes[0, 0].legend(fontsize=7)
+        fig.suptitle(title)
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        written.append(fname)
+    if history_best is not None:
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        hb = np.atleast_2d(history_best.T).T
+        for k in range(hb.shape[1]):
+            ax.plot(np.arange(1, hb.shape[0] + 1), hb[:, k], lw=1, alpha=0.8 if hb.shape[1] > 1 else 1)
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("best J (rad)")
+        ax.set_title("Convergence of the gain search")
+        ax.grid(alpha=0.3, which="both")
+        fig.tight_layout()
+        fig.savefig(out / "convergence.png", dpi=110)
+        plt.close(fig)
+        written.append("convergence.png")
+    return written

@@ -1,0 +1,85 @@
+"""alssa-tune end to end: every file written, bad configs exit 2, interrupts leave nothing."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from alssa_jax.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+SMOKE = ROOT / "configs" / "smoke.toml"
+EXPECTED = {"config.toml", "result.json", "history.csv", "tables.md", "torques.png", "position.png",
+            "position_error.png", "velocity.png", "velocity_error.png", "convergence.png"}
+
+
+def _cli(*args, **kw):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "alssa_jax.cli", *args], capture_output=True,
+                          text=True, env=env, cwd=kw.pop("cwd", ROOT), timeout=kw.pop("timeout", 300), **kw)
+
+
+def test_smoke_run_writes_every_file(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["--config", str(SMOKE), "--out", str(out), "--quiet", "--set", "search.runs=2"]) == 0
+    assert {p.name for p in out.iterdir()} == EXPECTED
+    result = json.loads((out / "result.json").read_text())
+    for key in ("best_gains", "best_objective", "best_iteration", "compile_seconds", "run_seconds",
+                "device", "versions", "seed", "runs", "metrics"):
+        assert key in result
+    assert len(result["runs"]) == 2 and set(result["best_gains"]) == {"alpha", "beta", "k1", "k2", "k3", "k4"}
+    assert result["best_objective"] == min(r["best_objective"] for r in result["runs"])
+    tables = (out / "tables.md").read_text()
+    assert "Table 3" in tables and "Table 4" in tables and "4.13e-05" in tables and "Optimisers" in tables
+    history = (out / "history.csv").read_text().splitlines()
+    assert history[0].startswith("optimizer,seed,iteration,best_J,median_J,alpha")
+    assert len(history) == 1 + 2 * 6
+    assert (out / "torques.png").read_bytes()[:4] == b"\x89PNG"
+    printed = capsys.readouterr().out
+    assert "best gains" in printed and "GFTSM" in printed
+    # an existing DIR is not overwritten without --force
+    assert main(["--config", str(SMOKE), "--out", str(out), "--quiet"]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("setting, key", [
+    ("search.population=0", "search.population"),
+    ("sim.horizon=-1", "sim.horizon"),
+    ("search.upper=[0.1,3,3,3,3,3]", "search.lower[0]"),
+    ("search.bogus=1", "search.bogus"),
+    ("sim.dt='fast'", "sim.dt"),
+])
+def test_bad_config_exits_2_with_one_line(tmp_path, capsys, setting, key):
+    assert main(["--config", str(SMOKE), "--out", str(tmp_path / "x"), "--set", setting]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and key in err and "Traceback" not in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_missing_config_file_as_a_user_sees_it(tmp_path):
+    proc = _cli("--config", str(tmp_path / "nope.toml"), timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [f"alssa-tune: error: config file not found: {tmp_path / 'nope.toml'}"]
+
+
+def test_interrupted_run_leaves_no_dir(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "alssa_jax.cli", "--config", str(SMOKE), "--out", str(out),
+                             "--set", "search.iterations=2000"], env=env, cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    # wait until the compiled loop reports progress, then interrupt it mid-search
+    while time.time() < deadline and not any(p.name.startswith(".run.partial") for p in tmp_path.iterdir()):
+        time.sleep(0.2)
+    time.sleep(8.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert list(tmp_path.iterdir()) == []
