@@ -272,29 +272,11 @@ jax.tree_util.register_pytree_node(ChainModel, lambda mdl: ((), mdl), lambda mdl
 # --------------------------------------------------------------------------------------------
 
 
-def _barrier(tree, on=True):
-    """lax.optimization_barrier over the traced scalars of tree (constants pass through)."""
-    if not on:
-        return tree
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    idx = [i for i, x in enumerate(leaves) if not _const(x)]
-    if not idx:
-        return tree
-    out = jax.lax.optimization_barrier([leaves[i] for i in idx])
-    for i, x in zip(idx, out):
-        leaves[i] = x
-    return jax.tree_util.tree_unflatten(treedef, leaves)
-
-
-BARRIERS = frozenset()
-
-
-def _dynamics_scalars(model: ChainModel, qs, vs, barriers=None):
+def _dynamics_scalars(model: ChainModel, qs, vs):
     """(M as a 6x6 nested tuple, bias as a 6-tuple) from per-joint scalars qs, vs."""
     n = NBODY
-    barriers = BARRIERS if barriers is None else barriers
     angles = [_sub(qs[i], model.qpos0[i]) for i in range(n)]
-    trig = _barrier([(jnp.cos(a), jnp.sin(a)) for a in angles], "trig" in barriers)
+    trig = [(jnp.cos(a), jnp.sin(a)) for a in angles]
     # ---- forward kinematics (world frame)
     R_prev, p_prev = _EYE3, _ZERO3
     p, z, R, d, c, Iw = [], [], [], [], [], []
@@ -308,8 +290,6 @@ def _dynamics_scalars(model: ChainModel, qs, vs, barriers=None):
         Iw.append(_rotate_sym(Ri, model.inertia[i]))
         p.append(pi); z.append(zi); R.append(Ri); d.append(di); c.append(ci)
         R_prev, p_prev = Ri, pi
-    if "fk" in barriers:
-        p, z, R, d, c, Iw = _barrier((p, z, R, d, c, Iw))
 
     # ---- M(q): composite rigid bodies, spatial inertias about the world origin
     # body: mass m, first moment h = m c, J = I_c + m (|c|^2 I - c c^T)
@@ -337,8 +317,6 @@ def _dynamics_scalars(model: ChainModel, qs, vs, barriers=None):
         M[k][k] = _add(M[k][k], model.armature[k])
         for j in range(k):
             M[k][j] = M[j][k]
-    if "mass" in barriers:
-        M = _barrier(M)
 
     # ---- bias = C qdot + G: recursive Newton-Euler, qddot = 0, base acceleration = -gravity
     w_prev, al_prev, a_prev = _ZERO3, _ZERO3, tuple(-g for g in model.gravity)
@@ -354,8 +332,6 @@ def _dynamics_scalars(model: ChainModel, qs, vs, barriers=None):
         F.append(_vscale(model.mass[i], a_c))
         N.append(_vadd(_symvec(Iw[i], al_i), _cross(w_i, _symvec(Iw[i], w_i))))
         w_prev, al_prev, a_prev = w_i, al_i, a_i
-    if "rnea" in barriers:
-        F, N = _barrier((F, N))
     f_next, n_next = _ZERO3, _ZERO3
     bias = [None] * n
     for i in reversed(range(n)):
@@ -411,9 +387,31 @@ def _as_float(x):
     return x
 
 
+# How the output scalars are assembled into arrays: "concat" (jnp.stack) or "dus" (a chain of
+# dynamic_update_slice), or None to pick by backend at trace time. XLA:CPU fuses a concatenate
+# with its operands' whole (shared) dependency cones and re-evaluates them per output element,
+# which made a step ~2x slower than MJX; separate in-place update fusions avoid that. On GPU a
+# single concatenate fusion is one kernel, which is what the latency-bound case wants.
+STACK = None
+
+
+def _stack_mode():
+    if STACK is not None:
+        return STACK
+    return "dus" if jax.default_backend() == "cpu" else "concat"
+
+
 def _stack(items, like):
-    """jnp.stack on the last axis; folded constants are broadcast to like's shape/dtype."""
-    return jnp.stack([jnp.full(like.shape, x, like.dtype) if _const(x) else x for x in items], axis=-1)
+    """Stack scalars on a new last axis; folded constants are broadcast to like's shape/dtype."""
+    items = [jnp.full(like.shape, x, like.dtype) if _const(x) else x.astype(like.dtype)
+             for x in items]
+    if _stack_mode() == "concat":
+        return jnp.stack(items, axis=-1)
+    out = jnp.zeros((*like.shape, len(items)), like.dtype)
+    zeros = (0,) * like.ndim
+    for k, x in enumerate(items):
+        out = jax.lax.dynamic_update_slice(out, x[..., None], (*zeros, k))
+    return out
 
 
 def chain_dynamics(model: ChainModel, q, qvel) -> Dynamics:
@@ -427,7 +425,8 @@ def chain_dynamics(model: ChainModel, q, qvel) -> Dynamics:
     qs = [q[..., i] for i in range(NBODY)]
     vs = [qvel[..., i] for i in range(NBODY)]
     M, bias = _dynamics_scalars(model, qs, vs)
-    mass = jnp.stack([_stack(row, like) for row in M], axis=-2)
+    mass = _stack([x for row in M for x in row], like)
+    mass = mass.reshape(*like.shape, NBODY, NBODY)
     return Dynamics(mass, _stack(bias, like))
 
 

@@ -62,7 +62,9 @@ class NoState(NamedTuple):
 
 
 def _matvec(mat, vec):
-    return _xp(vec).einsum("...ij,...j->...i", mat, vec)
+    # multiply-and-sum rather than einsum: on a GPU a batched 6x6 dot_general is a cuBLAS call of
+    # its own, while this fuses with the surrounding elementwise work.
+    return (mat * vec[..., None, :]).sum(-1)
 
 
 # -- building blocks -------------------------------------------------------------------------
@@ -118,8 +120,7 @@ def rbf_update(weights, h, s, gamma, dt, sign=-1.0):
     With e = q - q_d and f_hat added to tau (eq. 22), V_dot <= 0 (eq. 25) needs sign = -1; the
     paper's printed +gamma h s^T belongs to e = q_d - q.
     """
-    xp = _xp(s)
-    return weights + sign * gamma * dt * xp.einsum("...m,...j->...mj", h, s)
+    return weights + (sign * gamma * dt) * (h[..., :, None] * s[..., None, :])
 
 
 # -- the controllers --------------------------------------------------------------------------
@@ -160,7 +161,7 @@ def _tsm_controller(name: str, cfg: TSMConfig, dt: float, reaching: Callable) ->
                 + obs.bias)
         u_sw = _matvec(obs.mass, reaching(gains, s, cfg.a1, cfg.a2))   # eq. 13
         h = rbf_features(xp.concatenate([e, edot], axis=-1), cfg.rbf_centres, cfg.rbf_width)
-        f_hat = xp.einsum("...mj,...m->...j", state.weights, h)         # eq. 16, W_hat before update
+        f_hat = (state.weights * h[..., :, None]).sum(-2)              # eq. 16, W_hat before update
         v = cfg.eps_n * xp.sign(s)                                      # eq. 21
         tau = u_eq - u_sw + f_hat - v                                   # eq. 22
         weights = rbf_update(state.weights, h, s, cfg.gamma, dt, cfg.adaptation_sign)

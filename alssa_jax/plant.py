@@ -54,15 +54,20 @@ class Plant:
     disturbance_frequency: float
     dt: float
     integrator: str
+    backend: str = "mjx"
+    chain: object = None      # chain.ChainModel when backend == "chain"
 
 
 def make_plant(cfg: Config) -> Plant:
     """Build the plant for cfg (the MJX model in the current JAX precision)."""
+    from .chain import ChainModel   # chain builds on this module's Dynamics
+
     mj_model = build_mj_model(cfg.plant, cfg.sim)
     mjx_model = mjx.put_model(mj_model, impl="jax")
+    chain = ChainModel.from_mj_model(mj_model) if cfg.sim.backend == "chain" else None
     return Plant(mj_model, mjx_model, mjx.make_data(mjx_model), cfg.plant.viscous_friction,
                  cfg.plant.coulomb_friction, cfg.plant.disturbance_frequency, cfg.sim.dt,
-                 cfg.sim.integrator)
+                 cfg.sim.integrator, cfg.sim.backend, chain)
 
 
 class Dynamics(NamedTuple):
@@ -76,7 +81,12 @@ def dynamics(plant: Plant, q: jax.Array, qvel: jax.Array) -> Dynamics:
 
     Contacts, constraints, tendons, actuators and sensors are absent, so the stages MJX's
     `forward` would also run are no-ops; skipping them keeps the per-step graph small.
+    With backend "chain", the same M and bias come from `chain.chain_dynamics` instead.
     """
+    if plant.backend == "chain":
+        from .chain import chain_dynamics
+
+        return chain_dynamics(plant.chain, q, qvel)
     m = plant.mjx_model
     d = plant.data0.replace(qpos=q, qvel=qvel)
     d = smooth.kinematics(m, d)
@@ -100,6 +110,10 @@ def disturbance(plant: Plant, t, amplitude):
 def acceleration(plant: Plant, dyn: Dynamics, qvel, tau, t, amplitude):
     """q'' = M^-1 (tau - F - tau_d - (C qdot + G))."""
     qfrc_applied = tau - friction(plant, qvel) - disturbance(plant, t, amplitude)
+    if plant.backend == "chain":
+        from .chain import solve_spd
+
+        return solve_spd(dyn.mass, qfrc_applied - dyn.bias)
     chol = jax.scipy.linalg.cho_factor(dyn.mass)
     return jax.scipy.linalg.cho_solve(chol, qfrc_applied - dyn.bias)
 

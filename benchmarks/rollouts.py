@@ -47,7 +47,7 @@ def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
         times.append(time.perf_counter() - t0)
     run_s = float(np.median(times))
     steps = batch * cfg.sim.num_steps
-    return {"batch": batch, "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,
+    return {"batch": batch, "backend": cfg.sim.backend, "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,
             "horizon_s": cfg.sim.horizon, "compile_s": compile_s, "run_s": run_s,
             "arm_steps_per_s": steps / run_s, "us_per_step": 1e6 * run_s / cfg.sim.num_steps,
             "finite": int(np.isfinite(np.asarray(out.objective)).sum())}
@@ -60,19 +60,23 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", default="float32,float64")
     ap.add_argument("--unroll", default="1")
     ap.add_argument("--controller", default="alssa_rbftsm")
+    ap.add_argument("--backends", default="mjx,chain")
     ap.add_argument("--max-seconds", type=float, default=120.0,
                     help="skip larger batches once one run takes longer than this")
     ap.add_argument("--tag", default="")
     args = ap.parse_args(argv)
     rows = []
-    for prec in args.precision.split(","):
-        for unroll in (int(u) for u in args.unroll.split(",")):
+    combos = [(be, p, u) for be in args.backends.split(",") for p in args.precision.split(",")
+              for u in (int(x) for x in args.unroll.split(","))]
+    for backend, prec, unroll in combos:
             for batch in (int(b) for b in args.batches.split(",")):
-                cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll))
+                cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
+                                           backend=backend))
                 try:
                     row = measure(cfg, args.controller, batch)
                 except Exception as exc:  # out of memory, typically
-                    row = {"batch": batch, "precision": prec, "unroll": unroll, "error": type(exc).__name__}
+                    row = {"batch": batch, "backend": backend, "precision": prec, "unroll": unroll,
+                           "error": type(exc).__name__}
                     print(f"batch {batch} {prec}: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
                     rows.append(row)
                     break
@@ -82,7 +86,7 @@ def main(argv=None) -> int:
                     break
     record = {"env": environment(), "controller": args.controller, "rows": rows}
     path = write_record("rollouts" + (f"-{args.tag}" if args.tag else ""), record)
-    print(table(rows, ["batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
+    print(table(rows, ["backend", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
     print(f"wrote {path}")
     return 0
 

@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import alssa_jax.chain as chain_mod
 from alssa_jax.chain import ChainModel, chain_acceleration, chain_dynamics, solve_spd
 from alssa_jax.config import Config
 from alssa_jax.plant import build_mj_model, dense_mass_c
@@ -94,7 +95,9 @@ def test_general_chain_geometry():
         m.jnt_axis[i - 1] = a / np.linalg.norm(a)
         m.body_pos[i] += 0.05 * rng.normal(size=3)
     m.qpos0[:] = rng.uniform(-1, 1, 6)
-    _check_against_mujoco(m, n=5, seed=3)
+    model = ChainModel.from_mj_model(m)
+    # eager (op by op): nothing folds for this model, and compiling it would cost ~6 s
+    _check_against_mujoco(m, n=3, seed=3, f=lambda q, v: chain_dynamics(model, q, v))
 
 
 def test_vmap_matches_single(fns):
@@ -128,10 +131,17 @@ def test_solve_spd(mj):
 
 
 def test_acceleration(mj):
+    """chain_acceleration vs MuJoCo; run with the non-default output assembly, so both the
+    concatenate (GPU) and update-slice (CPU) paths are checked against MuJoCo."""
     model = ChainModel.from_mj_model(mj)
     qs, vs = _states(4, seed=7)
     tau = np.random.default_rng(8).normal(size=(4, 6))
-    acc = jax.jit(jax.vmap(lambda q, v, t: chain_acceleration(model, q, v, t)))(qs, vs, tau)
+    old = chain_mod.STACK
+    chain_mod.STACK = "concat" if chain_mod._stack_mode() == "dus" else "dus"
+    try:
+        acc = jax.jit(jax.vmap(lambda q, v, t: chain_acceleration(model, q, v, t)))(qs, vs, tau)
+    finally:
+        chain_mod.STACK = old
     for i in range(4):
         M_ref, b_ref = _reference(mj, qs[i], vs[i])
         ref = np.linalg.solve(M_ref, tau[i] - b_ref)
@@ -172,10 +182,17 @@ def test_fusion_friendly_hlo(mj):
         "solve": (jax.vmap(solve_spd), (jnp.zeros((8, 6, 6)), q)),
         "acceleration": (jax.vmap(lambda q, v, t: chain_acceleration(model, q, v, t)), (q, q, q)),
     }
-    for name, (fn, args) in fns.items():
-        text = jax.jit(fn).lower(*args).as_text()
-        for bad in ("dot_general", "cholesky", "custom_call", "gather", "triangular_solve"):
-            assert bad not in text, f"{name}: found {bad}"
+    old = chain_mod.STACK
+    try:
+        for mode in ("concat", "dus"):
+            chain_mod.STACK = mode
+            for name, (fn, args) in fns.items():
+                text = jax.jit(fn).lower(*args).as_text()
+                for bad in ("dot_general", "cholesky", "custom_call", "gather", "scatter",
+                            "triangular_solve"):
+                    assert bad not in text, f"{name} ({mode}): found {bad}"
+    finally:
+        chain_mod.STACK = old
 
 
 def test_model_is_static_pytree(mj):
