@@ -18,7 +18,7 @@ import numpy as np
 from . import optimizer as opt
 from .config import Config
 from .rollout import Engine
-from .sharding import constrain_batch
+from .sharding import constrain_batch, current_mesh
 
 
 class SearchResult(NamedTuple):
@@ -53,12 +53,16 @@ class Progress:
         self.total, self.label, self.stream, self.enabled = total, label, stream, enabled
         self.start: float | None = None
         self.calls = 0
+        self.last = 0
 
     def __call__(self, iteration, best) -> None:
         self.calls += 1
         if not self.enabled:
             return
         it = int(iteration) + 1
+        if it <= self.last:      # unordered callbacks (several devices) may repeat or arrive late
+            return
+        self.last = it
         now = time.perf_counter()
         if self.start is None:
             self.start = now
@@ -94,6 +98,9 @@ def make_search(engine: Engine, controller: str, optimizer: str, num_runs: int,
         scen = jax.tree_util.tree_map(constrain_batch, scen)
         return metrics(ctrl.gains(flat_gains), scen).objective
 
+    # Ordered host callbacks are single-device only; sharded searches report unordered.
+    ordered = current_mesh() is None
+
     def run(keys, lower, upper, params):
         num_iter = int(params.num_iterations)
         init = jax.vmap(lambda k: strategy.init(k, lower, upper, params))
@@ -109,7 +116,7 @@ def make_search(engine: Engine, controller: str, optimizer: str, num_runs: int,
             if progress is not None:
                 jax.lax.cond((t % progress_every == 0) | (t == num_iter - 1),
                              lambda: jax.debug.callback(progress, t, jnp.min(states.best_fitness),
-                                                        ordered=True),
+                                                        ordered=ordered),
                              lambda: None)
             med = jax.vmap(opt._median)(states.fitness)
             return states, opt.History(states.best_fitness, states.best_position, med)
@@ -130,11 +137,18 @@ class _Relay:
             self.target(iteration, best)
 
 
+def _search_key(engine: Engine, controller: str, optimizer: str, runs: int) -> tuple:
+    mesh = current_mesh()
+    devices = None if mesh is None else tuple(d.id for d in mesh.devices.flat)
+    return ("search", controller, optimizer, runs, engine.cfg.search.population,
+            engine.cfg.search.iterations, devices)
+
+
 def compiled_search(engine: Engine, controller: str, optimizer: str, runs: int):
     """The compiled search for these shapes, built once per engine: (executable, relay)."""
-    cfg = engine.cfg
-    key = ("search", controller, optimizer, runs, cfg.search.population, cfg.search.iterations)
+    key = _search_key(engine, controller, optimizer, runs)
     if key not in engine.cache:
+        cfg = engine.cfg
         relay = _Relay()
         search = make_search(engine, controller, optimizer, runs, relay, cfg.search.progress_every)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(runs))
@@ -159,8 +173,7 @@ def run_search(engine: Engine, controller: str | None = None, optimizer: str | N
     seed = cfg.search.seed if seed is None else seed
     runs = cfg.search.runs if runs is None else runs
     engine.activate()
-    fresh = ("search", controller, optimizer, runs, cfg.search.population,
-             cfg.search.iterations) not in engine.cache
+    fresh = _search_key(engine, controller, optimizer, runs) not in engine.cache
     executable, relay, compile_s = compiled_search(engine, controller, optimizer, runs)
     seeds = tuple(seed + i for i in range(runs))
     keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))

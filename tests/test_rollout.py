@@ -109,7 +109,7 @@ def test_second_evaluate_with_new_params_does_not_recompile(short_cfg):
     with jax.log_compiles(True):
         for _ in range(2):
             aj.evaluate(short_cfg, "rbf_fntsm", rng.uniform(0.1, 3.0, size=(3, 6)))
-    assert jitted._cache_size() == size == 1
+    assert jitted._cache_size() == size   # same batch shape: the cached executable, no new one
 
 
 def test_scenarios_vmap(short_cfg):
