@@ -128,3 +128,13 @@ def test_float32_close_to_float64(short_cfg):
     m64 = aj.evaluate(short_cfg, "alssa_rbftsm", np.array([PAPER_TUNED]))
     assert m32.objective.dtype == np.float32
     assert m32.objective[0] == pytest.approx(m64.objective[0], rel=1e-4)
+
+
+@pytest.mark.parametrize("controller", ["alssa_rbftsm", "gftsm"])
+def test_chain_backend_rollout_matches_mujoco_c_loop(short_cfg, controller):
+    """sim.backend = "chain" (fused RNEA/CRBA) against the same C reference: |dq| ~ 1e-16 rad."""
+    cfg = dataclasses.replace(short_cfg, sim=dataclasses.replace(short_cfg.sim, backend="chain"))
+    ref, _ = reference_rollout(cfg, controller)
+    traj = aj.simulate(cfg, controller)
+    np.testing.assert_allclose(traj.q, ref.q[:, 0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(traj.tau, ref.tau[:, 0], rtol=0, atol=1e-8)
