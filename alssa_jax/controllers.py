@@ -74,10 +74,23 @@ def bipolar_sigmoid(x):
     return _xp(x).tanh(0.5 * x)
 
 
+def _powers(mag, *exponents):
+    """mag ** a for each a, sharing one log (pow is log + exp; transcendentals dominate a step).
+
+    mag >= 0. Where mag == 0 the result is 0 for every exponent (the callers multiply it by
+    sgn or tanh of 0, so 0 ** 0 = 1 would not change their value).
+    """
+    xp = _xp(mag)
+    positive = mag > 0
+    log = xp.log(xp.where(positive, mag, 1.0))
+    return tuple(xp.where(positive, xp.exp(a * log), 0.0) for a in exponents)
+
+
 def sliding_surface(alpha, beta, lam, e, edot):
     """Eq. 6: s = edot + alpha e + beta |e|^lam sgn(e)."""
     xp = _xp(e)
-    return edot + alpha * e + beta * xp.abs(e) ** lam * xp.sign(e)
+    (pow_lam,) = _powers(xp.abs(e), lam)
+    return edot + alpha * e + beta * pow_lam * xp.sign(e)
 
 
 def adaptive_exponent(s, a1, a2):
@@ -91,19 +104,18 @@ def novel_reaching(gains: TSMGains, s, a1, a2):
     """Eq. 12's right-hand side, negated: k1|s|^a1 sig(s) + k2|s|^a2 tanh(s) + k3|s|^a3 f(s) + k4 s."""
     xp = _xp(s)
     mag = xp.abs(s)
-    a3 = adaptive_exponent(s, a1, a2)
-    f = xp.where(mag >= 1.0, bipolar_sigmoid(s), xp.tanh(s))          # eq. 11
-    return (gains.k1 * mag ** a1 * bipolar_sigmoid(s) + gains.k2 * mag ** a2 * xp.tanh(s)
-            + gains.k3 * mag ** a3 * f + gains.k4 * s)
+    p1, p2, p3 = _powers(mag, a1, a2, adaptive_exponent(s, a1, a2))
+    sig, tanh = bipolar_sigmoid(s), xp.tanh(s)
+    f = xp.where(mag >= 1.0, sig, tanh)                                # eq. 11
+    return gains.k1 * p1 * sig + gains.k2 * p2 * tanh + gains.k3 * p3 * f + gains.k4 * s
 
 
 def multipower_reaching(gains: TSMGains, s, a1, a2):
     """Eq. 9's right-hand side, negated (the traditional law, sgn everywhere)."""
     xp = _xp(s)
     mag, sgn = xp.abs(s), xp.sign(s)
-    a3 = adaptive_exponent(s, a1, a2)
-    return (gains.k1 * mag ** a1 * sgn + gains.k2 * mag ** a2 * sgn + gains.k3 * mag ** a3 * sgn
-            + gains.k4 * s)
+    p1, p2, p3 = _powers(mag, a1, a2, adaptive_exponent(s, a1, a2))
+    return (gains.k1 * p1 + gains.k2 * p2 + gains.k3 * p3) * sgn + gains.k4 * s
 
 
 def rbf_features(x, centres, width):
@@ -154,10 +166,11 @@ def _tsm_controller(name: str, cfg: TSMConfig, dt: float, reaching: Callable) ->
     def step(gains: TSMGains, state: RBFState, obs: Observation, t):
         xp = _xp(obs.q)
         e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
-        s = sliding_surface(gains.alpha, gains.beta, cfg.lam, e, edot)
+        pow_lam, pow_lam1 = _powers(xp.abs(e), cfg.lam, cfg.lam - 1.0)
+        s = edot + gains.alpha * e + gains.beta * pow_lam * xp.sign(e)           # eq. 6
         # eq. 8: nominal equivalent control
         u_eq = (_matvec(obs.mass, obs.qacc_ref - (gains.alpha * edot
-                                                  + gains.beta * cfg.lam * xp.abs(e) ** (cfg.lam - 1.0) * edot))
+                                                  + gains.beta * cfg.lam * pow_lam1 * edot))
                 + obs.bias)
         u_sw = _matvec(obs.mass, reaching(gains, s, cfg.a1, cfg.a2))   # eq. 13
         h = rbf_features(xp.concatenate([e, edot], axis=-1), cfg.rbf_centres, cfg.rbf_width)
@@ -188,8 +201,9 @@ def _gftsm_controller(cfg: GFTSMConfig) -> Controller:
         xp = _xp(obs.q)
         e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
         s = sliding_surface(gains.alpha, gains.beta, r_surface, e, edot)
-        guarded = xp.maximum(xp.abs(e), cfg.singularity_guard) ** (r_surface - 1.0)
-        s_dot = -gains.phi * s - gains.gamma * xp.abs(s) ** r_reach * xp.sign(s)
+        (guarded,) = _powers(xp.maximum(xp.abs(e), cfg.singularity_guard), r_surface - 1.0)
+        (reach,) = _powers(xp.abs(s), r_reach)
+        s_dot = -gains.phi * s - gains.gamma * reach * xp.sign(s)
         accel = obs.qacc_ref - gains.alpha * edot - gains.beta * r_surface * guarded * edot + s_dot
         return _matvec(obs.mass, accel) + obs.bias, state
 
