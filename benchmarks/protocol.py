@@ -54,7 +54,8 @@ def main(argv=None) -> int:
         for r in rows:
             r["wall_vs_first"] = r["wall_s"] / rows[0]["wall_s"]
     record = {"env": environment(), "config": args.config, "overrides": args.set, "rows": rows}
-    path = write_record("protocol", record)
+    tag = "-".join(f"K{r['runs']}" for r in rows)
+    path = write_record(f"protocol-{tag}-T{rows[0]['iterations']}", record)
     print(table(rows, ["runs", "backend", "precision", "unroll", "compile_s", "run_s", "wall_s",
                        "arm_steps_per_s", "best_J_min", "best_J_mean"]))
     print(f"wrote {path}")

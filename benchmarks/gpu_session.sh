@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# One device-tool call that measures everything the GPU record needs (see benchmarks/README.md):
+#   run(command="bash benchmarks/gpu_session.sh", carry=[".whl"], timeout_s=600)
+# Stages are time-boxed so the call ends inside its 10-minute limit; everything lands in
+# $OUT/gpu_session.tgz (benchmarks/results/*.json, runs/paper-gpu/, logs).
+set -u
+START=$(date +%s)
+SAVE=${OUT:-/tmp/out}; unset OUT
+left() { echo $(( ${1} - ($(date +%s) - START) )); }
+source benchmarks/device_setup.sh || exit 1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
+mkdir -p runs
+# 1. rollout throughput: fused chain backend (f32/f64, unroll 1/8) and MJX as the baseline
+timeout $(left 150) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,2048,65536 \
+  --precision float32,float64 --unroll 1,8 --backends chain --tag gpu-chain 2>&1 | tail -14 | tee -a runs_gpu.log
+timeout $(left 190) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 --precision float32 \
+  --unroll 1 --backends mjx --tag gpu-mjx 2>&1 | tail -4 | tee -a runs_gpu.log
+# pick the fastest chain variant at batch 30
+VARIANT=$(python3 - <<'PY'
+import json, glob
+rows = [r for f in glob.glob("benchmarks/results/rollouts-gpu-chain-*.json") for r in json.load(open(f))["rows"]
+        if r.get("batch") == 30 and "arm_steps_per_s" in r]
+best = max(rows, key=lambda r: r["arm_steps_per_s"])
+# prefer float64 (the default) when it is within 15% of the fastest
+f64 = [r for r in rows if r["precision"] == "float64"]
+if f64 and max(f64, key=lambda r: r["arm_steps_per_s"])["arm_steps_per_s"] > 0.85 * best["arm_steps_per_s"]:
+    best = max(f64, key=lambda r: r["arm_steps_per_s"])
+print(f"--set sim.backend=chain --set sim.precision={best['precision']} --set sim.unroll={best['unroll']}")
+PY
+)
+echo "variant: $VARIANT" | tee -a runs_gpu.log
+# 2. the paper's protocol through the CLI (tables, figures, result.json)
+timeout $(left 420) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -12 | tee -a runs_gpu.log
+# 3. K = 1 vs K = 32 independent searches in one batch (50 iterations each: the ratio is the point)
+timeout $(left 540) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=50 2>&1 | tail -4 | tee -a runs_gpu.log
+# 4. the C-loop peers on this host's CPU, against the project on the GPU (same call, same machine)
+timeout $(left 585) python3 benchmarks/peers.py --horizon 1.0 --backends chain,mjx 2>&1 | tail -7 | tee -a runs_gpu.log
+tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu runs_gpu.log 2>/dev/null
+echo "total $(( $(date +%s) - START )) s"
