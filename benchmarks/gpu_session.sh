@@ -6,7 +6,7 @@
 set -u
 START=$(date +%s)
 SAVE=${OUT:-/tmp/out}; unset OUT
-left() { echo $(( ${1} - ($(date +%s) - START) )); }
+left() { local t=$(( ${1} - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
 mkdir -p runs
