@@ -30,12 +30,12 @@ PY
 )
 echo "variant: $VARIANT" | tee -a runs_gpu.log
 # 2. the paper's protocol through the CLI (tables, figures, result.json)
-timeout $(left 420) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -12 | tee -a runs_gpu.log
+timeout $(left 400) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -12 | tee -a runs_gpu.log
 # 3. K = 1 vs K = 32 independent searches in one batch (50 iterations each: the ratio is the point)
-timeout $(left 540) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=50 2>&1 | tail -4 | tee -a runs_gpu.log
+timeout $(left 500) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=50 2>&1 | tail -4 | tee -a runs_gpu.log
 # 4. the C-loop peers on this host's CPU, against the project on the GPU (same call, same machine)
-timeout $(left 585) python3 benchmarks/peers.py --horizon 1.0 --backends chain,mjx 2>&1 | tail -7 | tee -a runs_gpu.log
+timeout $(left 550) python3 benchmarks/peers.py --horizon 1.0 --backends chain,mjx 2>&1 | tail -7 | tee -a runs_gpu.log
 # 5. the sharded code path on this one GPU (issue 5: multi-GPU kinds are withheld)
-timeout $(left 598) python3 benchmarks/scaling.py --devices 1,2 --runs 32 --iterations 20 $VARIANT 2>&1 | tail -5 | tee -a runs_gpu.log
+timeout $(left 590) python3 benchmarks/scaling.py --devices 1,2 --runs 32 --iterations 20 $VARIANT 2>&1 | tail -5 | tee -a runs_gpu.log
 tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu runs_gpu.log 2>/dev/null
 echo "total $(( $(date +%s) - START )) s"
