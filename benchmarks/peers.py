@@ -40,6 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=30)
     ap.add_argument("--serial-rollouts", type=int, default=3)
     ap.add_argument("--backends", default="mjx,chain")
+    ap.add_argument("--precisions", default="float64,float32")
     ap.add_argument("--controller", default="alssa_rbftsm")
     args = ap.parse_args(argv)
     cfg = Config(sim=SimConfig(horizon=args.horizon))
@@ -62,8 +63,8 @@ def main(argv=None) -> int:
                  "max_rel_dJ": 0.0})
     rows[0]["max_rel_dJ"] = abs(serial[0].objective - j_ref[args.serial_rollouts - 1]) / j_ref[args.serial_rollouts - 1]
 
-    for backend in args.backends.split(","):
-        bcfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, backend=backend))
+    for backend, prec in [(b, p) for b in args.backends.split(",") for p in args.precisions.split(",")]:
+        bcfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, backend=backend, precision=prec))
         engine = Engine(bcfg)
         engine.evaluate(args.controller, gains)          # compile
         times = []
@@ -73,7 +74,7 @@ def main(argv=None) -> int:
             jax.block_until_ready(m)
             times.append(time.perf_counter() - t0)
         j = np.asarray(m.objective)
-        rows.append({"method": f"alssa_jax-{backend}", "batch": args.batch,
+        rows.append({"method": f"alssa_jax-{backend}-{prec}", "batch": args.batch,
                      "arm_steps_per_s": args.batch * steps / float(np.median(times)),
                      "max_rel_dJ": float(np.max(np.abs(j - j_ref) / j_ref))})
     base = rows[1]["arm_steps_per_s"]
