@@ -40,7 +40,7 @@ save
 timeout $(left 500) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=50 2>&1 | tail -4 | tee -a runs_gpu.log
 save
 # 4. the C-loop peers on this host's CPU, against the project on the GPU (same call, same machine)
-timeout $(left 550) python3 benchmarks/peers.py --horizon 1.0 --backends chain,mjx 2>&1 | tail -7 | tee -a runs_gpu.log
+timeout $(left 550) python3 benchmarks/peers.py --horizon 1.0 --backends chain,mjx --precisions float64 2>&1 | tail -7 | tee -a runs_gpu.log
 save
 # 5. the sharded code path on this one GPU (issue 5: multi-GPU kinds are withheld)
 timeout $(left 590) python3 benchmarks/scaling.py --devices 1,2 --runs 32 --iterations 20 $VARIANT 2>&1 | tail -5 | tee -a runs_gpu.log
