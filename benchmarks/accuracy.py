@@ -28,6 +28,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default=str(Path(__file__).resolve().parent.parent / "configs" / "paper.toml"))
     ap.add_argument("--set", action="append", default=[])
+    ap.add_argument("--tag", default="")
     args = ap.parse_args(argv)
     cfg = aj.load_config(args.config, args.set)
     engine = get_engine(cfg)
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
         lines.append(f"| paper {label(name)} | – | " + " ".join(f"{x:.2g}" for x in PAPER_TABLE3[name])
                      + " | " + " ".join(f"{x:.2g}" for x in PAPER_TABLE4[name]) + " | – | – |")
     print("\n".join(lines))
-    path = write_record("accuracy", {"env": environment(), "config": args.config, "overrides": args.set,
+    path = write_record("accuracy" + (f"-{args.tag}" if args.tag else ""), {"env": environment(), "config": args.config, "overrides": args.set,
                                      "rows": record})
     print(f"wrote {path}")
     return 0
