@@ -7,7 +7,9 @@ set -u
 START=$(date +%s)
 SAVE=${OUT:-/tmp/out}; unset OUT
 save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu runs_gpu.log 2>/dev/null; }
-left() { local t=$(( ${1} - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
+# Stage deadlines are seconds from the start for a 420 s call; BUDGET=N scales them to an N s call.
+BUDGET=${BUDGET:-420}
+left() { local t=$(( ${1} * BUDGET / 420 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
 mkdir -p runs
