@@ -80,11 +80,12 @@ class Progress:
         stream.flush()
 
 
-def make_search(engine: Engine, controller: str, optimizer: str, num_runs: int,
+def make_search(engine: Engine, controller: str, optimizer: str,
                 progress: Callable | None = None, progress_every: int = 10):
     """A jitted `run(keys (K,), lower (D,), upper (D,), params) -> (states, History (T, K ...))`.
 
-    New seeds or bounds reuse the compiled loop; the population, iterations and K fix shapes.
+    K is the number of keys. New seeds or bounds reuse the compiled loop; the population, the
+    iterations and K fix shapes.
     """
     strategy = opt.get_strategy(optimizer)
     metrics = engine.metrics_fn(controller)
@@ -150,7 +151,7 @@ def compiled_search(engine: Engine, controller: str, optimizer: str, runs: int):
     if key not in engine.cache:
         cfg = engine.cfg
         relay = _Relay()
-        search = make_search(engine, controller, optimizer, runs, relay, cfg.search.progress_every)
+        search = make_search(engine, controller, optimizer, relay, cfg.search.progress_every)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(runs))
         bound = jnp.zeros(len(engine.controllers[controller].gain_names), engine.dtype)
         t0 = time.perf_counter()
