@@ -10,7 +10,7 @@ from alssa_jax.config import Config, ConfigError, from_dict, load_config, to_tom
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize("name", ["paper", "smoke", "alssa-vs-ssa"])
+@pytest.mark.parametrize("name", ["paper", "smoke", "alssa-vs-ssa", "wide-bounds"])
 def test_shipped_configs_load(name):
     cfg = load_config(ROOT / "configs" / f"{name}.toml")
     assert Path(cfg.plant.model).is_file()
