@@ -74,7 +74,7 @@ class Progress:
         eta_s = time.strftime("%M:%S", time.gmtime(eta)) if np.isfinite(eta) else "--:--"
         stream = self.stream or sys.stderr
         stream.write(f"\r{self.label}[{bar}] {it}/{self.total}  best J {float(best):.4e}  "
-                          f"{rate:6.1f} it/s  ETA {eta_s} ")
+                     f"{rate:6.1f} it/s  ETA {eta_s} ")
         if it >= self.total:
             stream.write("\n")
         stream.flush()
