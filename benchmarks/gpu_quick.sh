@@ -13,14 +13,7 @@ mkdir -p runs; nvidia-smi --query-gpu=name,memory.total,driver_version --format=
 timeout $(left 40) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 --precision float64 \
   --unroll 1,8 --backends chain --tag gpu-chain 2>&1 | tail -6 | tee -a runs_gpu.log
 save
-VARIANT=$(python3 - <<'PY'
-import json, glob
-rows = [r for f in glob.glob("benchmarks/results/rollouts-gpu-chain-*.json") for r in json.load(open(f))["rows"]
-        if r.get("batch") == 30 and "arm_steps_per_s" in r]
-best = max(rows, key=lambda r: r["arm_steps_per_s"]) if rows else {"precision": "float64", "unroll": 8}
-print(f"--set sim.backend=chain --set sim.precision={best['precision']} --set sim.unroll={best['unroll']}")
-PY
-)
+VARIANT=$(python3 benchmarks/pick_variant.py)
 echo "variant: $VARIANT" | tee -a runs_gpu.log
 timeout $(left 150) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -12 | tee -a runs_gpu.log
 save

@@ -20,19 +20,7 @@ save
 timeout $(left 100) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30 --precision float32 \
   --unroll 1 --backends mjx --tag gpu-mjx 2>&1 | tail -4 | tee -a runs_gpu.log
 save
-# pick the fastest chain variant at batch 30
-VARIANT=$(python3 - <<'PY'
-import json, glob
-rows = [r for f in glob.glob("benchmarks/results/rollouts-gpu-chain-*.json") for r in json.load(open(f))["rows"]
-        if r.get("batch") == 30 and "arm_steps_per_s" in r]
-best = max(rows, key=lambda r: r["arm_steps_per_s"])
-# prefer float64 (the default) when it is within 15% of the fastest
-f64 = [r for r in rows if r["precision"] == "float64"]
-if f64 and max(f64, key=lambda r: r["arm_steps_per_s"])["arm_steps_per_s"] > 0.85 * best["arm_steps_per_s"]:
-    best = max(f64, key=lambda r: r["arm_steps_per_s"])
-print(f"--set sim.backend=chain --set sim.precision={best['precision']} --set sim.unroll={best['unroll']}")
-PY
-)
+VARIANT=$(python3 benchmarks/pick_variant.py)
 echo "variant: $VARIANT" | tee -a runs_gpu.log
 save
 # 2. the paper's protocol through the CLI (tables, figures, result.json)
