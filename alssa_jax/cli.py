@@ -140,7 +140,7 @@ def _run(cfg, out: Path, quiet: bool) -> str:
         "compile_seconds": {n: r.compile_seconds for n, r in results.items()},
         "run_seconds": {n: r.run_seconds for n, r in results.items()},
         "wall_seconds": wall,
-        "device": str(jax.devices()[0].device_kind if hasattr(jax.devices()[0], "device_kind") else jax.devices()[0]),
+        "device": getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])),
         "platform": jax.default_backend(), "num_devices": cfg.search.devices or jax.device_count(),
         "versions": _versions(),
         "population": cfg.search.population, "iterations": cfg.search.iterations,

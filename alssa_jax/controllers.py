@@ -86,11 +86,15 @@ def _powers(mag, *exponents):
     return tuple(xp.where(positive, xp.exp(a * log), 0.0) for a in exponents)
 
 
+def _surface(alpha, beta, e, edot, pow_lam):
+    """Eq. 6 given |e|^lam already computed."""
+    return edot + alpha * e + beta * pow_lam * _xp(e).sign(e)
+
+
 def sliding_surface(alpha, beta, lam, e, edot):
     """Eq. 6: s = edot + alpha e + beta |e|^lam sgn(e)."""
-    xp = _xp(e)
-    (pow_lam,) = _powers(xp.abs(e), lam)
-    return edot + alpha * e + beta * pow_lam * xp.sign(e)
+    (pow_lam,) = _powers(_xp(e).abs(e), lam)
+    return _surface(alpha, beta, e, edot, pow_lam)
 
 
 def adaptive_exponent(s, a1, a2):
@@ -166,8 +170,8 @@ def _tsm_controller(name: str, cfg: TSMConfig, dt: float, reaching: Callable) ->
     def step(gains: TSMGains, state: RBFState, obs: Observation, t):
         xp = _xp(obs.q)
         e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
-        pow_lam, pow_lam1 = _powers(xp.abs(e), cfg.lam, cfg.lam - 1.0)
-        s = edot + gains.alpha * e + gains.beta * pow_lam * xp.sign(e)           # eq. 6
+        pow_lam, pow_lam1 = _powers(xp.abs(e), cfg.lam, cfg.lam - 1.0)   # one log for both
+        s = _surface(gains.alpha, gains.beta, e, edot, pow_lam)                 # eq. 6
         # eq. 8: nominal equivalent control
         u_eq = (_matvec(obs.mass, obs.qacc_ref - (gains.alpha * edot
                                                   + gains.beta * cfg.lam * pow_lam1 * edot))

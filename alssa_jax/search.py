@@ -52,11 +52,9 @@ class Progress:
     def __init__(self, total: int, label: str = "", stream=None, enabled: bool = True):
         self.total, self.label, self.stream, self.enabled = total, label, stream, enabled
         self.start: float | None = None
-        self.calls = 0
         self.last = 0
 
     def __call__(self, iteration, best) -> None:
-        self.calls += 1
         if not self.enabled:
             return
         it = int(iteration) + 1
