@@ -20,6 +20,10 @@ save
 timeout $(left 100) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30 --precision float32 \
   --unroll 1 --backends mjx --tag gpu-mjx 2>&1 | tail -4 | tee -a runs_gpu.log
 save
+# 1b. XLA GPU flags: while loops and conditionals inside CUDA command buffers (no host sync per step)
+XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout $(left 125) python3 benchmarks/rollouts.py \
+  --horizon 1.0 --batches 30 --precision float32,float64 --unroll 1,8 --backends chain --tag gpu-cmdbuf-chain 2>&1 | tail -6 | tee -a runs_gpu.log
+save
 VARIANT=$(python3 benchmarks/pick_variant.py)
 echo "variant: $VARIANT" | tee -a runs_gpu.log
 save
