@@ -33,7 +33,8 @@ class SimConfig:
     horizon: float = 10.0
     dt: float = 0.001
     integrator: str = "euler"          # "euler" (MuJoCo's semi-implicit Euler) or "rk4"
-    backend: str = "mjx"               # dynamics: "mjx" (MJX smooth pipeline) or "chain" (fused)
+    backend: str = "mjx"               # "mjx" (MJX smooth pipeline), "chain" (fused scalar dynamics)
+                                       # or "pallas" (chain, each metrics rollout one GPU kernel)
     precision: str = "float64"         # "float64" or "float32"
     disable_constraints: bool = True   # contacts, joint limits and the solver off
     divergence_threshold: float = 1e3  # |q| or |qdot| beyond this (rad, rad/s) counts as diverged
@@ -227,8 +228,8 @@ def validate(cfg: Config) -> Config:
         raise ConfigError(f"sim.dt: must be <= sim.horizon ({s.horizon}), got {s.dt}")
     if s.integrator not in ("euler", "rk4"):
         raise ConfigError(f"sim.integrator: allowed 'euler' or 'rk4', got {s.integrator!r}")
-    if s.backend not in ("mjx", "chain"):
-        raise ConfigError(f"sim.backend: allowed 'mjx' or 'chain', got {s.backend!r}")
+    if s.backend not in ("mjx", "chain", "pallas"):
+        raise ConfigError(f"sim.backend: allowed 'mjx', 'chain' or 'pallas', got {s.backend!r}")
     if s.precision not in ("float64", "float32"):
         raise ConfigError(f"sim.precision: allowed 'float64' or 'float32', got {s.precision!r}")
     _positive("sim.divergence_threshold", s.divergence_threshold)

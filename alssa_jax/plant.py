@@ -55,7 +55,7 @@ class Plant:
     dt: float
     integrator: str
     backend: str = "mjx"
-    chain: object = None      # chain.ChainModel when backend == "chain"
+    chain: object = None      # chain.ChainModel when backend is "chain" or "pallas"
 
 
 def make_plant(cfg: Config) -> Plant:
@@ -64,7 +64,7 @@ def make_plant(cfg: Config) -> Plant:
 
     mj_model = build_mj_model(cfg.plant, cfg.sim)
     mjx_model = mjx.put_model(mj_model, impl="jax")
-    chain = ChainModel.from_mj_model(mj_model) if cfg.sim.backend == "chain" else None
+    chain = ChainModel.from_mj_model(mj_model) if cfg.sim.backend != "mjx" else None
     return Plant(mj_model, mjx_model, mjx.make_data(mjx_model), cfg.plant.viscous_friction,
                  cfg.plant.coulomb_friction, cfg.plant.disturbance_frequency, cfg.sim.dt,
                  cfg.sim.integrator, cfg.sim.backend, chain)
@@ -81,9 +81,9 @@ def dynamics(plant: Plant, q: jax.Array, qvel: jax.Array) -> Dynamics:
 
     Contacts, constraints, tendons, actuators and sensors are absent, so the stages MJX's
     `forward` would also run are no-ops; skipping them keeps the per-step graph small.
-    With backend "chain", the same M and bias come from `chain.chain_dynamics` instead.
+    With backend "chain" (or "pallas"), the same M and bias come from `chain.chain_dynamics`.
     """
-    if plant.backend == "chain":
+    if plant.backend != "mjx":
         from .chain import chain_dynamics
 
         return chain_dynamics(plant.chain, q, qvel)
@@ -110,7 +110,7 @@ def disturbance(plant: Plant, t, amplitude):
 def acceleration(plant: Plant, dyn: Dynamics, qvel, tau, t, amplitude):
     """q'' = M^-1 (tau - F - tau_d - (C qdot + G))."""
     qfrc_applied = tau - friction(plant, qvel) - disturbance(plant, t, amplitude)
-    if plant.backend == "chain":
+    if plant.backend != "mjx":
         from .chain import solve_spd
 
         return solve_spd(dyn.mass, qfrc_applied - dyn.bias)

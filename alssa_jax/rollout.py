@@ -238,7 +238,14 @@ class Engine:
         return ctrl.gains(jnp.asarray(params, self.dtype))
 
     def metrics_fn(self, name: str):
-        """Pure (gains batch, scenario batch) -> Metrics batch; vmapped, not jitted."""
+        """Pure (gains batch, scenario batch) -> Metrics batch; vmapped, not jitted.
+
+        With sim.backend = "pallas" it is one kernel launch (`fused_rollout`), same numbers.
+        """
+        if self.cfg.sim.backend == "pallas":
+            from .fused_rollout import make_metrics_fn
+
+            return make_metrics_fn(self.plant, self.controllers[name], self.task, self.cfg)
         single = functools.partial(rollout_metrics, self.plant, self.controllers[name], self.task)
         return jax.vmap(single)
 
