@@ -1,0 +1,98 @@
+"""sim.backend = "pallas": the one-kernel rollout equals the scan rollout and lowers to Triton.
+
+Off a GPU the kernel runs in Pallas' interpreter, so these tests check its arithmetic; the
+cross-platform lowering test checks that every primitive in it has a Triton lowering rule, which
+is what a GPU build needs (the Triton compile itself happens on the GPU).
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from alssa_jax.config import Config, SearchConfig, SimConfig
+from alssa_jax.fused_rollout import BLOCK, make_metrics_fn
+from alssa_jax.rollout import get_engine
+from alssa_jax.search import run_search
+
+CONTROLLERS = ["alssa_rbftsm", "rbf_fntsm", "gftsm"]
+
+
+def _cfg(backend, precision="float64", integrator="euler", horizon=0.15):
+    return Config(sim=SimConfig(horizon=horizon, backend=backend, precision=precision,
+                                integrator=integrator))
+
+
+def _gains(name, cfg, batch):
+    d = len(get_engine(cfg).controllers[name].gain_names)
+    g = np.random.default_rng(1).uniform(0.1, 3.0, (batch, d))
+    g[2] = 1e5                      # diverges: must read +inf, and not disturb its neighbours
+    return g
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_kernel_matches_scan_rollout(controller):
+    """Every metric, float64, a batch that is not a multiple of the block (padding).
+
+    Euler only: XLA:CPU takes minutes to compile the interpreted rk4 kernel (4 forward passes
+    a step), so rk4 is covered by the lowering test below.
+    """
+    batch = BLOCK + 5
+    scan_cfg, fused_cfg = _cfg("chain"), _cfg("pallas")
+    g = _gains(controller, scan_cfg, batch)
+    ref = get_engine(scan_cfg).evaluate(controller, g)
+    out = get_engine(fused_cfg).evaluate(controller, g)
+    assert np.asarray(ref.diverged)[2] and np.asarray(out.diverged).tolist() == np.asarray(ref.diverged).tolist()
+    for field in ref._fields:
+        a, b = np.asarray(getattr(ref, field), float), np.asarray(getattr(out, field), float)
+        assert a.shape == b.shape, field
+        np.testing.assert_array_equal(np.isfinite(a), np.isfinite(b), err_msg=field)
+        fin = np.isfinite(a)
+        np.testing.assert_allclose(b[fin], a[fin], rtol=1e-12, atol=1e-15, err_msg=field)
+    assert np.isinf(np.asarray(out.objective)[2])
+
+
+def test_kernel_float32_and_scenarios():
+    """float32, and per-rollout scenarios (initial state, disturbance, model error) are honoured."""
+    scan_cfg, fused_cfg = _cfg("chain", "float32"), _cfg("pallas", "float32")
+    g = np.tile([[2.0, 0.4, 0.5, 0.5, 0.5, 0.5]], (3, 1))
+    scen = get_engine(scan_cfg).scenario()
+    scen = scen._replace(initial_position=jnp.stack([scen.initial_position, -scen.initial_position,
+                                                     0 * scen.initial_position]),
+                         initial_velocity=jnp.zeros((3, 6), jnp.float32),
+                         disturbance_amplitude=jnp.asarray([0.5, 0.0, 2.0], jnp.float32),
+                         model_scale=jnp.asarray([0.8, 1.0, 0.5], jnp.float32))
+    ref = get_engine(scan_cfg).evaluate("alssa_rbftsm", g, scen)
+    out = get_engine(fused_cfg).evaluate("alssa_rbftsm", g, scen)
+    assert np.asarray(out.objective).dtype == np.float32
+    assert len(set(np.asarray(out.objective).tolist())) == 3
+    np.testing.assert_allclose(out.objective, ref.objective, rtol=2e-5)
+    np.testing.assert_allclose(out.peak_torque, ref.peak_torque, rtol=2e-5)
+
+
+@pytest.mark.parametrize("precision,integrator", [("float64", "euler"), ("float32", "euler"),
+                                                  ("float64", "rk4")])
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_kernel_lowers_to_triton(controller, precision, integrator):
+    cfg = _cfg("pallas", precision, integrator, horizon=0.01)
+    engine = get_engine(cfg)
+    fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, cfg,
+                         interpret=False)
+    g = engine.gains(controller, np.ones((30, len(engine.controllers[controller].gain_names))))
+    scen = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (30, *x.shape)), engine.scenario())
+    text = jax.jit(fn).trace(g, scen).lower(lowering_platforms=("cuda",)).as_text()
+    assert "__gpu$xla.gpu.triton" in text
+    assert text.count("__gpu$xla.gpu.triton") == 1          # the whole rollout: one launch
+
+
+def test_search_with_pallas_backend_equals_chain():
+    """The compiled search is backend-agnostic: same seed, same result as the scan rollout."""
+    search = SearchConfig(population=5, iterations=3)
+    results = []
+    for backend in ("chain", "pallas"):
+        engine = get_engine(dataclasses.replace(_cfg(backend, horizon=0.05), search=search))
+        results.append(run_search(engine, optimizer="ssa", seed=3, quiet=True))
+    np.testing.assert_allclose(results[1].best_gains, results[0].best_gains, rtol=1e-12)
+    np.testing.assert_allclose(results[1].history_best, results[0].history_best, rtol=1e-12)
