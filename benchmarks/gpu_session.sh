@@ -14,27 +14,27 @@ source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
 mkdir -p runs
 # 1. correctness on this GPU: the Triton kernel and the scan rollout against the MuJoCo C peers (J check)
-timeout $(left 100) python3 benchmarks/peers.py --horizon 1.0 --backends pallas,chain \
+timeout $(left 90) python3 benchmarks/peers.py --horizon 1.0 --backends pallas,chain \
   --precisions float64,float32 2>&1 | tail -9 | tee -a runs_gpu.log
 save
-# 2. rollout throughput: the one-kernel rollout, then the scan rollout (chain), per batch
-timeout $(left 160) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,8192,65536,262144 \
+# 2. rollout throughput of the one-kernel rollout per batch
+timeout $(left 150) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,8192,65536,262144 \
   --precision float32,float64 --backends pallas --tag gpu-pallas 2>&1 | tail -13 | tee -a runs_gpu.log
-save
-timeout $(left 215) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 \
-  --precision float32,float64 --unroll 1 --backends chain --tag gpu-chain 2>&1 | tail -7 | tee -a runs_gpu.log
-save
-# 3. XLA GPU flags on the scan rollout: while loops inside CUDA command buffers
-XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout $(left 245) python3 benchmarks/rollouts.py \
-  --horizon 1.0 --batches 30 --precision float64 --backends chain --tag gpu-cmdbuf-chain 2>&1 | tail -4 | tee -a runs_gpu.log
 save
 VARIANT=$(python3 benchmarks/pick_variant.py)
 echo "variant: $VARIANT" | tee -a runs_gpu.log
-# 4. the paper's protocol through the CLI (tables, figures, result.json)
-timeout $(left 430) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -14 | tee -a runs_gpu.log
+# 3. the paper's protocol through the CLI (tables, figures, result.json)
+timeout $(left 330) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -14 | tee -a runs_gpu.log
 save
-# 5. K = 1 vs K = 32 independent searches in one batch (20 iterations each: the ratio is the point)
-timeout $(left 500) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
+# 4. K = 1 vs K = 32 independent searches in one batch (20 iterations each: the ratio is the point)
+timeout $(left 400) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
+save
+# 5. the scan rollout (chain backend) per batch, and with while loops in CUDA command buffers
+timeout $(left 460) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 \
+  --precision float32,float64 --backends chain --tag gpu-chain 2>&1 | tail -7 | tee -a runs_gpu.log
+save
+XLA_FLAGS="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" timeout $(left 495) python3 benchmarks/rollouts.py \
+  --horizon 1.0 --batches 30 --precision float64 --backends chain --tag gpu-cmdbuf-chain 2>&1 | tail -4 | tee -a runs_gpu.log
 save
 # 6. the MJX scan rollout, the baseline of the earlier GPU record, in this same call
 timeout $(left 535) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30 --precision float32 \
