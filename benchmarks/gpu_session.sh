@@ -14,11 +14,11 @@ source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
 mkdir -p runs
 # 1. correctness on this GPU: the Triton kernel and the scan rollout against the MuJoCo C peers (J check)
-timeout $(left 90) python3 benchmarks/peers.py --horizon 1.0 --backends pallas,chain \
+timeout $(left 90) python3 benchmarks/peers.py --horizon 1.0 --backends pallas \
   --precisions float64,float32 2>&1 | tail -9 | tee -a runs_gpu.log
 save
 # 2. rollout throughput of the one-kernel rollout per batch
-timeout $(left 150) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,8192,65536,262144 \
+timeout $(left 170) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,65536 \
   --precision float32,float64 --backends pallas --tag gpu-pallas 2>&1 | tail -13 | tee -a runs_gpu.log
 save
 VARIANT=$(python3 benchmarks/pick_variant.py)

@@ -63,26 +63,38 @@ def main(argv=None) -> int:
                  "max_rel_dJ": 0.0})
     rows[0]["max_rel_dJ"] = abs(serial[0].objective - j_ref[args.serial_rollouts - 1]) / j_ref[args.serial_rollouts - 1]
 
+    def save():   # after every row, so a time-boxed run keeps what it measured
+        base = rows[1]["arm_steps_per_s"]
+        for r in rows:
+            if "arm_steps_per_s" in r:
+                r["vs_c_lockstep"] = r["arm_steps_per_s"] / base
+                r["protocol_min"] = PROTOCOL_ARM_STEPS / r["arm_steps_per_s"] / 60
+        record = {"env": environment(), "horizon_s": args.horizon, "controller": args.controller, "rows": rows}
+        return write_record("peers", record)
+
+    path = save()
     for backend, prec in [(b, p) for b in args.backends.split(",") for p in args.precisions.split(",")]:
         bcfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, backend=backend, precision=prec))
-        engine = Engine(bcfg)
-        engine.evaluate(args.controller, gains)          # compile
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            m = engine.evaluate(args.controller, gains)
-            jax.block_until_ready(m)
-            times.append(time.perf_counter() - t0)
+        try:
+            engine = Engine(bcfg)
+            engine.evaluate(args.controller, gains)          # compile
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                m = engine.evaluate(args.controller, gains)
+                jax.block_until_ready(m)
+                times.append(time.perf_counter() - t0)
+        except Exception as exc:  # a backend that cannot build here is a finding, not a stop
+            rows.append({"method": f"alssa_jax-{backend}-{prec}", "error": f"{type(exc).__name__}: {str(exc)[:300]}"})
+            print(rows[-1], flush=True)
+            path = save()
+            continue
         j = np.asarray(m.objective)
         rows.append({"method": f"alssa_jax-{backend}-{prec}", "batch": args.batch,
                      "arm_steps_per_s": args.batch * steps / float(np.median(times)),
                      "max_rel_dJ": float(np.max(np.abs(j - j_ref) / j_ref))})
-    base = rows[1]["arm_steps_per_s"]
-    for r in rows:
-        r["vs_c_lockstep"] = r["arm_steps_per_s"] / base
-        r["protocol_min"] = PROTOCOL_ARM_STEPS / r["arm_steps_per_s"] / 60
-    record = {"env": environment(), "horizon_s": args.horizon, "controller": args.controller, "rows": rows}
-    path = write_record("peers", record)
+        print(rows[-1], flush=True)
+        path = save()
     print(table(rows, ["method", "batch", "arm_steps_per_s", "vs_c_lockstep", "protocol_min", "max_rel_dJ"]))
     print(f"wrote {path}")
     return 0

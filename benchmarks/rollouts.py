@@ -66,6 +66,11 @@ def main(argv=None) -> int:
     ap.add_argument("--tag", default="")
     args = ap.parse_args(argv)
     rows = []
+
+    def save():   # after every row, so a time-boxed run keeps what it measured
+        record = {"env": environment(), "controller": args.controller, "rows": rows}
+        return write_record("rollouts" + (f"-{args.tag}" if args.tag else ""), record)
+
     combos = [(be, p, u) for be in args.backends.split(",") for p in args.precision.split(",")
               for u in (int(x) for x in args.unroll.split(","))]
     for backend, prec, unroll in combos:
@@ -77,15 +82,17 @@ def main(argv=None) -> int:
                 except Exception as exc:  # out of memory, typically
                     row = {"batch": batch, "backend": backend, "precision": prec, "unroll": unroll,
                            "error": type(exc).__name__}
+                    row["message"] = str(exc)[:300]
                     print(f"batch {batch} {prec}: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
                     rows.append(row)
+                    save()
                     break
                 rows.append(row)
                 print(row, flush=True)
+                save()
                 if row["run_s"] > args.max_seconds:
                     break
-    record = {"env": environment(), "controller": args.controller, "rows": rows}
-    path = write_record("rollouts" + (f"-{args.tag}" if args.tag else ""), record)
+    path = save()
     print(table(rows, ["backend", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
     print(f"wrote {path}")
     return 0
