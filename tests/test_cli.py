@@ -71,13 +71,13 @@ def test_interrupted_run_leaves_no_dir(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "alssa_jax.cli", "--config", str(SMOKE), "--out", str(out),
-                             "--set", "search.iterations=2000"], env=env, cwd=ROOT,
+                             "--set", "search.iterations=2000", "--set", "sim.horizon=0.2"], env=env, cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     # wait until the compiled loop reports progress, then interrupt it mid-search
     while time.time() < deadline and not any(p.name.startswith(".run.partial") for p in tmp_path.iterdir()):
         time.sleep(0.2)
-    time.sleep(8.0)
+    time.sleep(4.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
