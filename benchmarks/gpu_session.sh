@@ -10,25 +10,30 @@ save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu runs_
 # Stage deadlines are seconds from the start for a 540 s call; BUDGET=N scales them to an N s call.
 BUDGET=${BUDGET:-540}
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
+# Under 450 s the call keeps what the record needs most: checks, kernel throughput, protocol, K.
+SHORT=$(( BUDGET < 450 ))
+if [ $SHORT = 1 ]; then BATCHES=30,65536 PEERS=float64 D1=100 D2=190 D3=450 D4=535
+else BATCHES=30,960,65536 PEERS=float64,float32 D1=90 D2=170 D3=330 D4=400; fi
 source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
 mkdir -p runs
 # 1. correctness on this GPU: the Triton kernel and the scan rollout against the MuJoCo C peers (J check)
-timeout $(left 90) python3 benchmarks/peers.py --horizon 1.0 --backends pallas \
-  --precisions float64,float32 2>&1 | tail -9 | tee -a runs_gpu.log
+timeout $(left $D1) python3 benchmarks/peers.py --horizon 1.0 --backends pallas \
+  --precisions $PEERS 2>&1 | tail -9 | tee -a runs_gpu.log
 save
 # 2. rollout throughput of the one-kernel rollout per batch
-timeout $(left 170) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,65536 \
+timeout $(left $D2) python3 benchmarks/rollouts.py --horizon 1.0 --batches $BATCHES \
   --precision float32,float64 --backends pallas --tag gpu-pallas 2>&1 | tail -13 | tee -a runs_gpu.log
 save
 VARIANT=$(python3 benchmarks/pick_variant.py)
 echo "variant: $VARIANT" | tee -a runs_gpu.log
 # 3. the paper's protocol through the CLI (tables, figures, result.json)
-timeout $(left 330) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -14 | tee -a runs_gpu.log
+timeout $(left $D3) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu --force --quiet $VARIANT 2>&1 | tail -14 | tee -a runs_gpu.log
 save
 # 4. K = 1 vs K = 32 independent searches in one batch (20 iterations each: the ratio is the point)
-timeout $(left 400) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
+timeout $(left $D4) python3 benchmarks/protocol.py --runs 1,32 --quiet $VARIANT --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
 save
+[ $SHORT = 1 ] && { echo "total $(( $(date +%s) - START )) s (short)" | tee -a runs_gpu.log; save; exit 0; }
 # 5. the scan rollout (chain backend) per batch, and with while loops in CUDA command buffers
 timeout $(left 460) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 \
   --precision float32,float64 --backends chain --tag gpu-chain 2>&1 | tail -7 | tee -a runs_gpu.log
