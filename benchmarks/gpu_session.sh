@@ -12,18 +12,21 @@ BUDGET=${BUDGET:-540}
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 # Under 450 s the call keeps what the record needs most: checks, kernel throughput, protocol, K.
 SHORT=$(( BUDGET < 450 ))
-if [ $SHORT = 1 ]; then BATCHES=30,65536 PEERS=float64 D1=100 D2=190 D3=450 D4=535
+TINY=$(( BUDGET < 250 ))
+RPREC=float32,float64
+if [ $TINY = 1 ]; then BATCHES=30,65536 PEERS= RPREC=float32 D1=0 D2=150 D3=500 D4=535
+elif [ $SHORT = 1 ]; then BATCHES=30,65536 PEERS=float64 D1=100 D2=190 D3=450 D4=535
 else BATCHES=30,960,65536 PEERS=float64,float32 D1=90 D2=170 D3=330 D4=400; fi
 source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
 mkdir -p runs
 # 1. correctness on this GPU: the Triton kernel and the scan rollout against the MuJoCo C peers (J check)
-timeout $(left $D1) python3 benchmarks/peers.py --horizon 1.0 --backends pallas \
+[ -n "$PEERS" ] && timeout $(left $D1) python3 benchmarks/peers.py --horizon 1.0 --backends pallas \
   --precisions $PEERS 2>&1 | tail -9 | tee -a runs_gpu.log
 save
 # 2. rollout throughput of the one-kernel rollout per batch
 timeout $(left $D2) python3 benchmarks/rollouts.py --horizon 1.0 --batches $BATCHES \
-  --precision float32,float64 --backends pallas --tag gpu-pallas 2>&1 | tail -13 | tee -a runs_gpu.log
+  --precision $RPREC --backends pallas --tag gpu-pallas 2>&1 | tail -13 | tee -a runs_gpu.log
 save
 VARIANT=$(python3 benchmarks/pick_variant.py)
 echo "variant: $VARIANT" | tee -a runs_gpu.log
