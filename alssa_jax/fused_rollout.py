@@ -20,6 +20,7 @@ make_metrics_fn(plant, controller, task, cfg)   (gains (B,), scenarios (B,)) -> 
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -226,6 +227,9 @@ def make_metrics_fn(plant, controller: ctl.Controller, task, cfg: Config, *,
     num_gains = len(controller.gain_names)
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    if not interpret:   # JAX 0.11 warns at every Triton lowering; Mosaic GPU needs 128-lane blocks
+        warnings.filterwarnings("ignore", message="The Pallas Triton backend is deprecated",
+                                category=DeprecationWarning)
 
     def call(packed):
         kernel = lambda i, o: _kernel(i, o, law=law, gains_type=controller.gains_type,

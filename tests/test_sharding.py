@@ -1,4 +1,5 @@
-"""The sharded search on 4 forced CPU devices equals the single-device search (issue 5)."""
+"""The sharded search on 4 forced CPU devices equals the single-device search (issue 5),
+for the scan rollout (SPMD partitioner) and the one-kernel rollout (shard_map)."""
 
 import json
 import os
@@ -25,7 +26,14 @@ with use_devices(4) as mesh:
     # the executable really is partitioned over the 4 devices
     exe = engine.cache[("search", "alssa_rbftsm", "ssa", 2, 5, 3, (0, 1, 2, 3))][0]
     text = exe.as_text()
+# the one-kernel rollout goes through shard_map: same search on 1 and 4 devices
+fused = get_engine(Config(sim=SimConfig(horizon=0.05, backend="pallas"),
+                          search=SearchConfig(population=5, iterations=3, runs=2)))
+fused_single = run_search(fused, optimizer="ssa", seed=4, quiet=True)
+with use_devices(4):
+    fused_sharded = run_search(fused, optimizer="ssa", seed=4, quiet=True)
 print(json.dumps({
+    "fused_equal": float(np.max(np.abs(fused_single.history_best - fused_sharded.history_best))),
     "mesh": mesh.size,
     "gains_equal": float(np.max(np.abs(single.best_gains - sharded.best_gains))),
     "hist_equal": float(np.max(np.abs(single.history_best - sharded.history_best))),
@@ -44,3 +52,4 @@ def test_sharded_search_equals_single_device(tmp_path):
     assert out["mesh"] == 4
     assert out["partitioned"]
     assert out["gains_equal"] < 1e-12 and out["hist_equal"] < 1e-12
+    assert out["fused_equal"] < 1e-12
