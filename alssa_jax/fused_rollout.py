@@ -30,6 +30,8 @@ from jax.experimental import pallas as pl
 from . import controllers as ctl
 from .chain import NBODY, _dynamics_scalars, _mul, _solve_scalars
 from .config import Config
+from .plant import disturbance, friction
+from .rollout import Metrics, reference_scalars
 from .sharding import current_mesh
 
 BLOCK = 32          # rollouts per kernel instance: one warp, one rollout per thread
@@ -123,14 +125,11 @@ def _kernel(in_ref, out_ref, *, law: _Law, gains_type, num_gains: int, plant, ta
     amplitude, scale = row(o + 2 * N), row(o + 2 * N + 1)
     zero = q0[0] * 0.0
     chain, dt = plant.chain, task.dt
-    a, w = task.reference_amplitude, task.reference_frequency
     thr = task.divergence_threshold
 
     def solve(mass, bias, qv, tau, t):              # plant.acceleration, chain backend
-        dist = amplitude * jnp.sin(plant.disturbance_frequency * t)
-        rhs = [tau[i] - (plant.viscous_friction * qv[i] + plant.coulomb_friction * jnp.sign(qv[i]))
-               - dist - bias[i] for i in range(N)]
-        return _solve_scalars(mass, rhs)
+        dist = disturbance(plant, t, amplitude)
+        return _solve_scalars(mass, [tau[i] - friction(plant, qv[i]) - dist - bias[i] for i in range(N)])
 
     def accel(q, qv, tau, t):                       # a fresh forward pass (rk4's inner stages)
         return solve(*_dynamics_scalars(chain, q, qv), qv, tau, t)
@@ -138,8 +137,7 @@ def _kernel(in_ref, out_ref, *, law: _Law, gains_type, num_gains: int, plant, ta
     def body(k, carry):
         q, qv, ctrl, diverged, sums = carry
         t = k.astype(dtype) * dt
-        sin_t, cos_t = jnp.sin(w * t), jnp.cos(w * t)
-        q_ref, qvel_ref, qacc_ref = a * sin_t, a * w * cos_t, -a * w * w * sin_t
+        q_ref, qvel_ref, qacc_ref = reference_scalars(task, t)
         mass, bias = _dynamics_scalars(chain, q, qv)
         obs = _Obs(q, qv, [q_ref] * N, [qvel_ref] * N, [qacc_ref] * N,
                    [[_mul(scale, mass[i][j]) for j in range(N)] for i in range(N)],
@@ -180,9 +178,7 @@ def _kernel(in_ref, out_ref, *, law: _Law, gains_type, num_gains: int, plant, ta
     inf = jnp.full_like(zero, jnp.inf)
     pick = lambda x: jnp.where(diverged, inf, x)
     window = task.num_steps - task.steady_start
-    total = abs_err[0]
-    for x in abs_err[1:]:
-        total = total + x
+    total = sum(abs_err[1:], abs_err[0])
     outputs = ([pick(total / (task.num_steps * 6))] + [pick(x / window) for x in steady_err]
                + [pick(x) for x in steady_max] + [pick(x) for x in variation]
                + [pick(x) for x in peak] + [jnp.where(diverged, 1.0, 0.0).astype(dtype)])
@@ -209,8 +205,7 @@ def _rk4(accel, q, qv, qacc, tau, t, dt):
 def _compiler_params():
     from jax.experimental.pallas import triton as pl_triton
 
-    params = getattr(pl_triton, "CompilerParams", None) or getattr(pl_triton, "TritonCompilerParams")
-    return params(num_warps=1, num_stages=1)
+    return pl_triton.CompilerParams(num_warps=1, num_stages=1)
 
 
 def make_metrics_fn(plant, controller: ctl.Controller, task, cfg: Config, *,
@@ -221,8 +216,6 @@ def make_metrics_fn(plant, controller: ctl.Controller, task, cfg: Config, *,
     batched Scenario (B,), like `jax.vmap(rollout_metrics)`. interpret: run Pallas' interpreter
     (default: whenever the default backend is not a GPU).
     """
-    from .rollout import Metrics
-
     law = _LAWS[controller.name](cfg)
     num_gains = len(controller.gain_names)
     if interpret is None:

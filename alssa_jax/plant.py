@@ -103,8 +103,8 @@ def friction(plant: Plant, qvel):
 
 
 def disturbance(plant: Plant, t, amplitude):
-    """tau_d = A sin(w t) on every joint, N m."""
-    return jnp.full((6,), 1.0, dtype=jnp.result_type(t)) * amplitude * jnp.sin(plant.disturbance_frequency * t)
+    """tau_d = A sin(w t), N m, the same on every joint (it broadcasts against (..., 6))."""
+    return amplitude * jnp.sin(plant.disturbance_frequency * t)
 
 
 def acceleration(plant: Plant, dyn: Dynamics, qvel, tau, t, amplitude):

@@ -14,13 +14,7 @@ import numpy as np
 from .config import Config
 from .controllers import Observation, default_gains, make_controller
 from .plant import build_mj_model
-from .rollout import Metrics, Task, Trajectory, metrics_from_trajectory
-
-
-def _reference_np(task: Task, t: float):
-    a, w = task.reference_amplitude, task.reference_frequency
-    one = np.ones(6)
-    return a * np.sin(w * t) * one, a * w * np.cos(w * t) * one, -a * w * w * np.sin(w * t) * one
+from .rollout import Metrics, Task, Trajectory, metrics_from_trajectory, reference_scalars
 
 
 def reference_rollout(cfg: Config, controller: str, params=None, *, batch: int = 1,
@@ -68,7 +62,7 @@ def reference_rollout(cfg: Config, controller: str, params=None, *, batch: int =
             bias[b] = d.qfrc_bias
             q[b] = d.qpos
             qvel[b] = d.qvel
-        q_ref, qvel_ref, qacc_ref = _reference_np(task, t)
+        q_ref, qvel_ref, qacc_ref = (x * np.ones(6) for x in reference_scalars(task, t, np))
         obs = Observation(q, qvel, q_ref, qvel_ref, qacc_ref, scale * mass, scale * bias)
         tau, state = ctrl.step(gains, state, obs, t)
         applied = tau - (fv * qvel + fc * np.sign(qvel)) - amp * np.sin(freq * t)

@@ -73,11 +73,17 @@ class Task:
                    cfg.sim.divergence_threshold, cfg.sim.unroll)
 
 
-def reference(task: Task, t):
-    """q_d = A sin(w t) on every joint and its first two derivatives, each (6,)."""
+def reference_scalars(task: Task, t, xp=jnp):
+    """q_d = A sin(w t) and its first two derivatives at t, the same for every joint."""
     a, w = task.reference_amplitude, task.reference_frequency
+    sin, cos = xp.sin(w * t), xp.cos(w * t)
+    return a * sin, a * w * cos, -a * w * w * sin
+
+
+def reference(task: Task, t):
+    """reference_scalars on every joint, each (6,)."""
     one = jnp.ones((6,), dtype=jnp.result_type(t))
-    return a * jnp.sin(w * t) * one, a * w * jnp.cos(w * t) * one, -a * w * w * jnp.sin(w * t) * one
+    return tuple(x * one for x in reference_scalars(task, t))
 
 
 def default_scenario(cfg: Config) -> Scenario:

@@ -74,24 +74,19 @@ def main(argv=None) -> int:
     combos = [(be, p, u) for be in args.backends.split(",") for p in args.precision.split(",")
               for u in (int(x) for x in args.unroll.split(","))]
     for backend, prec, unroll in combos:
-            for batch in (int(b) for b in args.batches.split(",")):
-                cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
-                                           backend=backend))
-                try:
-                    row = measure(cfg, args.controller, batch)
-                except Exception as exc:  # out of memory, typically
-                    row = {"batch": batch, "backend": backend, "precision": prec, "unroll": unroll,
-                           "error": type(exc).__name__}
-                    row["message"] = str(exc)[:300]
-                    print(f"batch {batch} {prec}: {type(exc).__name__}: {str(exc)[:200]}", flush=True)
-                    rows.append(row)
-                    save()
-                    break
-                rows.append(row)
-                print(row, flush=True)
-                save()
-                if row["run_s"] > args.max_seconds:
-                    break
+        for batch in (int(b) for b in args.batches.split(",")):
+            cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
+                                       backend=backend))
+            try:
+                row = measure(cfg, args.controller, batch)
+            except Exception as exc:  # out of memory, typically; larger batches are skipped
+                row = {"batch": batch, "backend": backend, "precision": prec, "unroll": unroll,
+                       "error": type(exc).__name__, "message": str(exc)[:300]}
+            rows.append(row)
+            print(row, flush=True)
+            save()
+            if "error" in row or row["run_s"] > args.max_seconds:
+                break
     path = save()
     print(table(rows, ["backend", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
     print(f"wrote {path}")
