@@ -104,12 +104,13 @@ def _run(cfg, out: Path, quiet: bool) -> str:
     best_run = int(np.argmin(main.best_objective))
     best = dict(zip(main.gain_names, map(float, main.best_gains[best_run])))
 
+    to_1pct = {name: iterations_to_within(r.history_best) for name, r in results.items()}
     runs = []
     for name, r in results.items():
         for k, seed in enumerate(r.seeds):
             runs.append({"optimizer": name, "seed": seed, "best_objective": float(r.best_objective[k]),
                          "best_iteration": int(r.best_iteration[k]),
-                         "iterations_to_1pct": int(iterations_to_within(r.history_best)[k]),
+                         "iterations_to_1pct": int(to_1pct[name][k]),
                          "best_gains": dict(zip(r.gain_names, map(float, r.best_gains[k])))})
 
     # Full trajectories: the tuned controller and the baselines at their config gains.
@@ -125,7 +126,7 @@ def _run(cfg, out: Path, quiet: bool) -> str:
 
     comparison = []
     for name, r in results.items():
-        its = iterations_to_within(r.history_best)
+        its = to_1pct[name]
         comparison.append({"optimizer": name, "runs": len(r.seeds),
                            "final_mean": float(np.mean(r.best_objective)),
                            "final_std": float(np.std(r.best_objective)),
