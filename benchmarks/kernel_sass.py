@@ -1,0 +1,132 @@
+"""What the one-kernel rollout (sim.backend = "pallas") becomes on a Hopper GPU, without one.
+
+    pip install triton==3.5.0          # its compiler, ptxas and cuobjdump; no GPU needed
+    python benchmarks/kernel_sass.py [--precision float32,float64] [--integrator euler]
+        [--controller alssa_rbftsm] [--arch 90]
+
+Lowers the kernel for CUDA (as the GPU run would), compiles its Triton IR with the pip Triton for
+sm_<arch>, and reports per precision: Triton compile seconds on this host, registers and spill bytes
+per thread (ptxas -v), and the SASS instructions of the time-step loop, by opcode. The GPU's own
+XLA bundles another Triton, so its compile time and code can differ. Writes
+benchmarks/results/kernel-sass-<platform>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import alssa_jax  # noqa: E402,F401  (XLA flags before JAX starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from alssa_jax.config import Config, SimConfig  # noqa: E402
+from alssa_jax.fused_rollout import make_metrics_fn  # noqa: E402
+from alssa_jax.rollout import Engine  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import environment, table, write_record  # noqa: E402
+
+
+def kernel_ttir(precision: str, integrator: str, controller: str) -> str:
+    """The kernel's Triton IR (text) as JAX lowers it for CUDA."""
+    from jax._src.pallas.triton import pallas_call_registration as registration
+
+    captured = []
+    lower = registration.lowering.lower_jaxpr_to_triton_module
+
+    def capture(*args, **kwargs):
+        result = lower(*args, **kwargs)
+        captured.append(result.module.operation.get_asm(enable_debug_info=False))
+        return result
+
+    registration.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
+                                   integrator=integrator))
+        engine = Engine(cfg)
+        ctrl = engine.controllers[controller]
+        fn = make_metrics_fn(engine.plant, ctrl, engine.task, cfg, interpret=False)
+        gains = engine.gains(controller, np.ones((32, len(ctrl.gain_names))))
+        scen = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (32, *x.shape)),
+                                      engine.scenario())
+        jax.jit(fn).trace(gains, scen).lower(lowering_platforms=("cuda",))
+    finally:
+        registration.lowering.lower_jaxpr_to_triton_module = lower
+    (text,) = captured
+    return text
+
+
+def loop_profile(sass: str) -> dict:
+    """Instruction counts of the longest backward branch's body: the time-step loop."""
+    ins = [(int(a, 16), t.strip()) for a, t in re.findall(r"/\*([0-9a-f]{4,})\*/\s+([^;]*);", sass)]
+    loops = [(addr - int(m.group(1), 16), int(m.group(1), 16), addr) for addr, text in ins
+             if (m := re.search(r"BRA 0x([0-9a-f]+)", text)) and int(m.group(1), 16) < addr]
+    _, start, end = max(loops)
+    body = [t for a, t in ins if start <= a <= end]
+    ops = collections.Counter(re.sub(r"^@!?U?P\w+\s+", "", t).split()[0].split(".")[0] for t in body)
+    return {"loop_instructions": len(body),
+            "loop_local_memory_ops": ops["LDL"] + ops["STL"],
+            "loop_opcodes": dict(ops.most_common(12)),
+            "kernel_instructions": len(ins)}
+
+
+def measure(precision: str, integrator: str, controller: str, arch: int) -> dict:
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    bin_dir = Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["TRITON_CACHE_DIR"] = tmp        # time a cold compile, as on a fresh GPU host
+        src = Path(tmp) / "kernel.ttir"
+        src.write_text(kernel_ttir(precision, integrator, controller))
+        t0 = time.perf_counter()
+        kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
+                                options=dict(num_warps=1, num_stages=1))
+        compile_s = time.perf_counter() - t0
+        ptx, cubin = Path(tmp) / "k.ptx", Path(tmp) / "k.cubin"
+        ptx.write_text(kernel.asm["ptx"])
+        cubin.write_bytes(kernel.asm["cubin"])
+        info = subprocess.run([str(bin_dir / "ptxas"), "-v", f"--gpu-name=sm_{arch}a", str(ptx),
+                               "-o", str(Path(tmp) / "v.cubin")],
+                              capture_output=True, text=True, check=True).stderr
+        sass = subprocess.run([str(bin_dir / "cuobjdump"), "-sass", str(cubin)],
+                              capture_output=True, text=True, check=True).stdout
+    num = lambda pattern: int(re.search(pattern, info).group(1))
+    return {"precision": precision, "integrator": integrator, "controller": controller,
+            "arch": f"sm_{arch}", "triton": triton.__version__,
+            "triton_compile_s": round(compile_s, 1), "registers": num(r"Used (\d+) registers"),
+            "spill_store_bytes": num(r"(\d+) bytes spill stores"),
+            "spill_load_bytes": num(r"(\d+) bytes spill loads"), **loop_profile(sass)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--precision", default="float32,float64")
+    ap.add_argument("--integrator", default="euler", choices=["euler", "rk4"])
+    ap.add_argument("--controller", default="alssa_rbftsm")
+    ap.add_argument("--arch", type=int, default=90)
+    args = ap.parse_args()
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        sys.exit("kernel_sass.py needs Triton's compiler: pip install triton==3.5.0")
+    rows = []
+    for precision in args.precision.split(","):
+        rows.append(measure(precision, args.integrator, args.controller, args.arch))
+        write_record("kernel-sass", {"env": environment(), "rows": rows})
+    print(table(rows, ["precision", "integrator", "triton_compile_s", "registers",
+                       "spill_store_bytes", "loop_instructions", "loop_local_memory_ops"]))
+
+
+if __name__ == "__main__":
+    main()
