@@ -16,6 +16,7 @@ Off a GPU the kernel runs in Pallas' interpreter (for tests; use "chain" for spe
 Public API
 ----------
 make_metrics_fn(plant, controller, task, cfg)   (gains (B,), scenarios (B,)) -> Metrics (B,)
+lower_for_gpu(engine, controller, batch)        the kernel rollout lowered for CUDA, on any host
 """
 
 from __future__ import annotations
@@ -265,4 +266,17 @@ def make_metrics_fn(plant, controller: ctl.Controller, task, cfg: Config, *,
     return fn
 
 
-__all__ = ["make_metrics_fn", "BLOCK"]
+def lower_for_gpu(engine, controller: str, batch: int = BLOCK):
+    """The kernel rollout of `controller` (unit gains, default scenario) lowered for CUDA.
+
+    Works on a host without a GPU: what a GPU build would compile (jax.stages.Lowered).
+    """
+    fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, engine.cfg,
+                         interpret=False)
+    gains = engine.gains(controller, jnp.ones((batch, len(engine.controllers[controller].gain_names))))
+    scenarios = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)),
+                                       engine.scenario())
+    return jax.jit(fn).trace(gains, scenarios).lower(lowering_platforms=("cuda",))
+
+
+__all__ = ["make_metrics_fn", "lower_for_gpu", "BLOCK"]

@@ -25,12 +25,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import alssa_jax  # noqa: E402,F401  (XLA flags before JAX starts)
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
 from alssa_jax.config import Config, SimConfig  # noqa: E402
-from alssa_jax.fused_rollout import make_metrics_fn  # noqa: E402
+from alssa_jax.fused_rollout import lower_for_gpu  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -53,13 +49,7 @@ def kernel_ttir(precision: str, integrator: str, controller: str) -> str:
     try:
         cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
                                    integrator=integrator))
-        engine = Engine(cfg)
-        ctrl = engine.controllers[controller]
-        fn = make_metrics_fn(engine.plant, ctrl, engine.task, cfg, interpret=False)
-        gains = engine.gains(controller, np.ones((32, len(ctrl.gain_names))))
-        scen = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (32, *x.shape)),
-                                      engine.scenario())
-        jax.jit(fn).trace(gains, scen).lower(lowering_platforms=("cuda",))
+        lower_for_gpu(Engine(cfg), controller)
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
     (text,) = captured
@@ -86,12 +76,18 @@ def measure(precision: str, integrator: str, controller: str, arch: int) -> dict
 
     bin_dir = Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
     with tempfile.TemporaryDirectory() as tmp:
+        previous_cache = os.environ.get("TRITON_CACHE_DIR")
         os.environ["TRITON_CACHE_DIR"] = tmp        # time a cold compile, as on a fresh GPU host
         src = Path(tmp) / "kernel.ttir"
         src.write_text(kernel_ttir(precision, integrator, controller))
         t0 = time.perf_counter()
-        kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
-                                options=dict(num_warps=1, num_stages=1))
+        try:
+            kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
+                                    options=dict(num_warps=1, num_stages=1))
+        finally:
+            os.environ.pop("TRITON_CACHE_DIR")
+            if previous_cache is not None:
+                os.environ["TRITON_CACHE_DIR"] = previous_cache
         compile_s = time.perf_counter() - t0
         ptx, cubin = Path(tmp) / "k.ptx", Path(tmp) / "k.cubin"
         ptx.write_text(kernel.asm["ptx"])

@@ -7,13 +7,12 @@ is what a GPU build needs (the Triton compile itself happens on the GPU).
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from alssa_jax.config import Config, SearchConfig, SimConfig
-from alssa_jax.fused_rollout import BLOCK, make_metrics_fn
+from alssa_jax.fused_rollout import BLOCK, lower_for_gpu
 from alssa_jax.rollout import get_engine
 from alssa_jax.search import run_search
 
@@ -76,13 +75,8 @@ def test_kernel_float32_and_scenarios():
                                                   ("float64", "rk4")])
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_kernel_lowers_to_triton(controller, precision, integrator):
-    cfg = _cfg("pallas", precision, integrator, horizon=0.01)
-    engine = get_engine(cfg)
-    fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, cfg,
-                         interpret=False)
-    g = engine.gains(controller, np.ones((30, len(engine.controllers[controller].gain_names))))
-    scen = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (30, *x.shape)), engine.scenario())
-    text = jax.jit(fn).trace(g, scen).lower(lowering_platforms=("cuda",)).as_text()
+    engine = get_engine(_cfg("pallas", precision, integrator, horizon=0.01))
+    text = lower_for_gpu(engine, controller, batch=30).as_text()
     assert "__gpu$xla.gpu.triton" in text
     assert text.count("__gpu$xla.gpu.triton") == 1          # the whole rollout: one launch
 
