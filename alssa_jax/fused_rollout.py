@@ -77,6 +77,27 @@ def per_joint_metrics(plant: Plant, controller: Controller, task: Task, gains,
     return finish(sums, state.diverged, task.num_steps, task.steady_start)
 
 
+def _column(x, i: int, axis: int):
+    """Index i of x along `axis`, the axis kept at size 1: a masked sum, exact (one nonzero term)."""
+    index = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis)
+    return jnp.sum(jnp.where(index == i, x, jnp.zeros_like(x)), axis=axis, keepdims=True)
+
+
+def _place(out, value, i: int, axis: int):
+    """out with index i along `axis` set to value (size 1 on that axis), as a select."""
+    index = jax.lax.broadcasted_iota(jnp.int32, out.shape, axis)
+    return jnp.where(index == i, jnp.broadcast_to(value, out.shape), out)
+
+
+# Triton's coalescing pass walks the whole kernel once per memory operation, and a Pallas store is
+# a load and a store, so the kernels' field-by-field reads and writes (88 memory operations for
+# kernel_lanes = 1, 26 for 8) made that pass nearly all of the Triton compile. The outputs are now
+# put together in registers (selects, once a kernel) and written by one whole-block store; the
+# lane kernel reads its inputs as four (LANE_BLOCK, 8) tiles. The inputs of kernel_lanes = 1 stay
+# one (BLOCK,) row a load: a whole-block load would be coalesced into a layout of four rollouts a
+# thread, which Triton then carries into the time loop (9x the instructions, measured). Counts and
+# seconds: benchmarks/results/kernel-sass-blockio-cpu.json.
+
 def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task):
     """One block of rollouts, the whole horizon (per_joint_metrics on the block's tile)."""
     row = lambda i: in_ref[i, :]
@@ -89,26 +110,28 @@ def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task
     m = per_joint_metrics(plant, controller, task, gains, scenario)
     outputs = ([m.objective, *m.steady_mean_error, *m.steady_max_error, *m.torque_variation,
                 *m.peak_torque, jnp.where(m.diverged, 1.0, 0.0).astype(m.objective.dtype)])
+    out = jnp.zeros(out_ref.shape, m.objective.dtype)
     for i, x in enumerate(outputs):
-        out_ref[i, :] = x
-    for i in range(len(outputs), OUT_ROWS):
-        out_ref[i, :] = outputs[0] * 0.0
+        out = _place(out, x[None, :], i, 0)
+    out_ref[...] = out
 
 
 def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task):
     """One block of LANE_BLOCK rollouts (rows), the whole horizon, joints across the lanes."""
-    col = lambda i: in_ref[:, i:i + 1]
-    tile = lambda i: Lanes(in_ref[:, i:i + LANE_WIDTH])
-    gains = controller.gains_type(*(col(i) for i in range(len(controller.gain_names))))
     w = LANE_WIDTH
-    scenario = Scenario(tile(w), tile(2 * w),
-                        **{f: col(3 * w + j) for j, f in enumerate(SCALAR_FIELDS)})
+    tiles = [in_ref[:, k * w:(k + 1) * w] for k in range(LANE_IN // w)]   # (LANE_BLOCK, w) each
+    gains = controller.gains_type(*(_column(tiles[0], i, 1) for i in range(len(controller.gain_names))))
+    scenario = Scenario(Lanes(tiles[1]), Lanes(tiles[2]),
+                        **{f: _column(tiles[3], j, 1) for j, f in enumerate(SCALAR_FIELDS)})
     m = per_joint_metrics(plant, controller, task, gains, scenario)
-    out_ref[:, 0:1] = m.objective
-    out_ref[:, 1:2] = jnp.where(m.diverged, 1.0, 0.0).astype(m.objective.dtype)
+    rows = out_ref.shape[0]
+    out = jnp.zeros((rows, LANE_OUT // w, w), m.objective.dtype)
+    head = _place(_place(jnp.zeros((rows, w), out.dtype), m.objective, 0, 1),
+                  jnp.where(m.diverged, 1.0, 0.0).astype(out.dtype), 1, 1)
     fields = (m.steady_mean_error, m.steady_max_error, m.torque_variation, m.peak_torque)
-    for i, x in enumerate(fields, start=1):
-        out_ref[:, i * w:(i + 1) * w] = x.value
+    for k, x in enumerate((head, *(f.value for f in fields))):
+        out = _place(out, x[:, None, :], k, 1)
+    out_ref[...] = out.reshape(rows, LANE_OUT)
 
 
 def _compiler_params():
