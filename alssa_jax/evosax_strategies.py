@@ -1,4 +1,4 @@
-"""Established optimisers from evosax 0.3 (CMA-ES, PSO, DE) behind alssa_jax's Strategy interface.
+"""Established optimisers from evosax 0.3 (CMA-ES, PSO, DE and a DE preset) behind alssa_jax's Strategy interface.
 
     state = strategy.init(key, lower, upper, params)           # params: optimizer.SwarmParams
     candidates, state = strategy.ask(state, params)            # (N, D), inside the box
@@ -34,8 +34,12 @@ from . import optimizer as opt
 
 CMA_STD_INIT = 0.25   # CMA-ES initial step size, as a fraction of each side of the box
 
-_CLASSES = {"cma_es": "CMA_ES", "pso": "PSO", "de": "DifferentialEvolution"}
-_MIN_POPULATION = {"cma_es": 2, "pso": 1, "de": 4}
+_CLASSES = {"cma_es": "CMA_ES", "pso": "PSO", "de": "DifferentialEvolution",
+            "de_separable": "DifferentialEvolution"}
+_MIN_POPULATION = {"cma_es": 2, "pso": 1, "de": 4, "de_separable": 4}
+# Storn & Price (1997) for separable objectives: a low crossover rate changes few coordinates a
+# trial, so a coordinate-wise structure is searched nearly one axis at a time.
+DE_SEPARABLE = {"crossover_rate": 0.1, "differential_weight": 0.5}
 
 
 @functools.lru_cache(maxsize=None)
@@ -56,6 +60,11 @@ def _es_params(name: str, es):
     params = es.default_params
     if name == "cma_es":
         params = params.replace(std_init=jnp.asarray(CMA_STD_INIT))
+    if name == "de_separable":
+        weight = DE_SEPARABLE["differential_weight"]
+        params = params.replace(crossover_rate=DE_SEPARABLE["crossover_rate"],
+                                differential_weight=weight, differential_weight_min=weight,
+                                differential_weight_max=weight)
     return params
 
 
@@ -78,7 +87,7 @@ def _fresh_inner(name, es, key, unit_positions, fitness):
 
 
 def make_strategy(name: str) -> opt.Strategy:
-    """The Strategy for evosax's ``name`` ("cma_es", "pso" or "de")."""
+    """The Strategy for evosax's ``name`` ("cma_es", "pso", "de" or "de_separable")."""
     if name not in _CLASSES:
         raise ValueError(f"unknown evosax strategy {name!r}; allowed: {', '.join(_CLASSES)}")
 
@@ -129,6 +138,11 @@ PSO = make_strategy("pso")
 DE = make_strategy("de")
 """Differential evolution (Storn & Price) rand-to-best/1/bin, evosax defaults (F 0.8, CR 0.9)."""
 
-STRATEGIES = {"cma_es": CMA_ES, "pso": PSO, "de": DE}
+DE_SEPARABLE_STRATEGY = make_strategy("de_separable")
+"""The same DE with Storn & Price's setting for separable objectives (CR 0.1, F 0.5): strong on
+Rastrigin-like problems, weaker than CMA-ES where the coordinates are coupled (Rosenbrock)."""
 
-__all__ = ["CMA_ES", "CMA_STD_INIT", "DE", "PSO", "STRATEGIES", "make_strategy"]
+STRATEGIES = {"cma_es": CMA_ES, "pso": PSO, "de": DE, "de_separable": DE_SEPARABLE_STRATEGY}
+
+__all__ = ["CMA_ES", "CMA_STD_INIT", "DE", "DE_SEPARABLE", "DE_SEPARABLE_STRATEGY", "PSO",
+           "STRATEGIES", "make_strategy"]

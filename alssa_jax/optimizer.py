@@ -426,8 +426,8 @@ STRATEGIES = {
 }
 """The native strategies (no dependency beyond JAX)."""
 
-EXTERNAL_STRATEGIES = {"cma_es": "alssa_jax.evosax_strategies", "pso": "alssa_jax.evosax_strategies",
-                       "de": "alssa_jax.evosax_strategies"}
+EXTERNAL_STRATEGIES = {name: "alssa_jax.evosax_strategies"
+                       for name in ("cma_es", "pso", "de", "de_separable")}
 """Strategies from optional libraries: name -> the module whose STRATEGIES holds it."""
 
 

@@ -33,7 +33,8 @@ CONTROLLER_GAINS = {
 CONTROLLER_NAMES = tuple(CONTROLLER_GAINS)
 
 # Optimisers (init / ask / tell strategies).
-OPTIMIZER_NAMES = ("alssa", "ssa", "random_search", "alssa_corrected", "cma_es", "pso", "de")
+OPTIMIZER_NAMES = ("alssa", "ssa", "random_search", "alssa_corrected", "cma_es", "pso", "de",
+                   "de_separable")
 # ALSSA's hyperparameters (eq. 29 inertia weight, eq. 33 leader count): the one source of defaults.
 ALSSA_DEFAULTS = {"w_max": 0.9, "w_min": 0.4, "b0": 0.75, "k0": 0.2}
 

@@ -43,7 +43,7 @@ from _common import RESULTS, environment, write_record  # noqa: E402
 # value a run must reach for "evaluations to target" (functions); the tuning target is relative
 FUNCTION_TARGETS = {"sphere": 1e-6, "rastrigin": 10.0, "rosenbrock": 10.0, "ackley": 1e-3}
 TUNING_TARGET_REL = 0.01   # within 1 % of the lowest J any run of any optimiser found
-ESTABLISHED = ("cma_es", "pso", "de")
+ESTABLISHED = ("cma_es", "pso", "de", "de_separable")
 
 
 def function_histories(name: str, fn_names: list[str], dim: int, population: int,

@@ -552,7 +552,7 @@ def test_num_failed_counts_failures():
 # ----------------------------------------------------------------- evosax adapter
 
 
-@pytest.mark.parametrize("name", ["cma_es", "pso", "de"])
+@pytest.mark.parametrize("name", ["cma_es", "pso", "de", "de_separable"])
 def test_evosax_adapter_bounds_repair_and_progress(name):
     """Candidates are clipped in the unit cube: with the optimum outside the box the best is on
     its face, and every optimiser improves on its uniform initial population."""
@@ -585,3 +585,24 @@ def test_evosax_algorithm_first_built_inside_a_trace_does_not_leak(name):
                                                width * jnp.ones(3), params=params))
         state, _ = run(jax.random.PRNGKey(0))
         assert np.isfinite(float(state.best_fitness))
+
+
+def test_de_separable_changes_few_coordinates_a_trial():
+    """de_separable is evosax's DE with CR 0.1 (Storn & Price's setting for separable
+    objectives): a trial vector keeps most of its parent's coordinates; plain DE (CR 0.9) few."""
+    from alssa_jax import evosax_strategies
+
+    N, D = 16, 40
+    lo, hi = -jnp.ones(D), jnp.ones(D)
+    sphere = lambda x: jnp.sum(x ** 2, axis=-1)
+    kept = {}
+    for name in ("de", "de_separable"):
+        s, p = opt.get_strategy(name), opt.SwarmParams(N, 3)
+        state = s.init(jax.random.PRNGKey(0), lo, hi, p)
+        cands, state = s.ask(state, p)                         # iteration 0: the initial swarm
+        state = s.tell(state, cands, sphere(cands), p)
+        trial, _ = s.ask(state, p)
+        parents = evosax_strategies._from_unit(state.inner.population, state)
+        kept[name] = float(jnp.mean(jnp.isclose(trial, parents, rtol=0, atol=1e-12)))
+    assert evosax_strategies.DE_SEPARABLE["crossover_rate"] == 0.1
+    assert kept["de_separable"] > 0.75 and kept["de"] < 0.25, kept
