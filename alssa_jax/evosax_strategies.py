@@ -34,38 +34,39 @@ from . import optimizer as opt
 
 CMA_STD_INIT = 0.25   # CMA-ES initial step size, as a fraction of each side of the box
 
-_CLASSES = {"cma_es": "CMA_ES", "pso": "PSO", "de": "DifferentialEvolution",
-            "de_separable": "DifferentialEvolution"}
-_MIN_POPULATION = {"cma_es": 2, "pso": 1, "de": 4, "de_separable": 4}
+_CLASSES = {"cma_es": "CMA_ES", "pso": "PSO", "de": "DifferentialEvolution"}
+_MIN_POPULATION = {"cma_es": 2, "pso": 1, "de": 4}
 # Storn & Price (1997) for separable objectives: a low crossover rate changes few coordinates a
 # trial, so a coordinate-wise structure is searched nearly one axis at a time.
 DE_SEPARABLE = {"crossover_rate": 0.1, "differential_weight": 0.5}
 
 
 @functools.lru_cache(maxsize=None)
-def _algorithm(name: str, population: int, dim: int):
-    """The evosax algorithm object for (name, N, D); cached so its jitted methods are reused."""
+def _algorithm(algorithm: str, population: int, dim: int):
+    """The evosax algorithm object for (algorithm, N, D); cached so its jitted methods are reused."""
     import evosax.algorithms as algorithms
 
-    if population < _MIN_POPULATION[name]:
-        raise ValueError(f"{name}: population must be >= {_MIN_POPULATION[name]}, got {population}")
+    if population < _MIN_POPULATION[algorithm]:
+        raise ValueError(f"{algorithm}: population must be >= {_MIN_POPULATION[algorithm]}, "
+                         f"got {population}")
     # concrete arrays even when first called inside a trace: the cached object outlives it (a
     # tracer kept in it would leak into the next trace that reuses the object)
     with jax.ensure_compile_time_eval():
-        return getattr(algorithms, _CLASSES[name])(population_size=population,
-                                                   solution=jnp.zeros(dim))
+        return getattr(algorithms, _CLASSES[algorithm])(population_size=population,
+                                                        solution=jnp.zeros(dim))
 
 
-def _es_params(name: str, es):
+def _es_params(algorithm: str, es, settings: dict):
+    """evosax's default params with ours: CMA-ES's step size, then the strategy's settings (for
+    DE, differential_weight also sets its min and max: a fixed F)."""
     params = es.default_params
-    if name == "cma_es":
+    if algorithm == "cma_es":
         params = params.replace(std_init=jnp.asarray(CMA_STD_INIT))
-    if name == "de_separable":
-        weight = DE_SEPARABLE["differential_weight"]
-        params = params.replace(crossover_rate=DE_SEPARABLE["crossover_rate"],
-                                differential_weight=weight, differential_weight_min=weight,
-                                differential_weight_max=weight)
-    return params
+    settings = dict(settings)
+    if algorithm == "de" and "differential_weight" in settings:
+        weight = settings["differential_weight"]
+        settings.update(differential_weight_min=weight, differential_weight_max=weight)
+    return params.replace(**settings)
 
 
 def _to_unit(x, state):
@@ -76,34 +77,46 @@ def _from_unit(u, state):
     return state.lower + jnp.clip(u, 0.0, 1.0) * (state.upper - state.lower)
 
 
-def _fresh_inner(name, es, key, unit_positions, fitness):
+def _fresh_inner(algorithm, es, params, key, unit_positions, fitness):
     """evosax's state started from the evaluated initial population (unit cube)."""
-    params = _es_params(name, es)
-    if name == "cma_es":
+    if algorithm == "cma_es":
         best = unit_positions[jnp.argmin(fitness)]
         best = jnp.where(jnp.all(fitness == jnp.inf), 0.5, best)   # all failed: box centre
         return es.init(key, best, params)
     return es.init(key, unit_positions, fitness, params)
 
 
-def make_strategy(name: str) -> opt.Strategy:
-    """The Strategy for evosax's ``name`` ("cma_es", "pso", "de" or "de_separable")."""
-    if name not in _CLASSES:
-        raise ValueError(f"unknown evosax strategy {name!r}; allowed: {', '.join(_CLASSES)}")
+def make_strategy(algorithm: str, *, name: str | None = None, **settings) -> opt.Strategy:
+    """The Strategy for evosax's ``algorithm`` ("cma_es", "pso" or "de").
+
+    settings: fields of the evosax algorithm's params to override (e.g. crossover_rate=0.1 for
+    DE); name: the strategy's name (default: the algorithm's).
+    """
+    if algorithm not in _CLASSES:
+        raise ValueError(f"unknown evosax strategy {algorithm!r}; allowed: {', '.join(_CLASSES)}")
+    name = name or algorithm
+    if settings:
+        fields = _algorithm(algorithm, max(_MIN_POPULATION[algorithm], 4), 1).default_params.__dataclass_fields__
+        unknown = sorted(set(settings) - set(fields))
+        if unknown:
+            raise ValueError(f"{algorithm}: unknown setting(s) {', '.join(unknown)}; allowed: "
+                             f"{', '.join(fields)}")
+    es_params = lambda es: _es_params(algorithm, es, settings)
 
     def init(key, lower, upper, params):
         state = opt._init(key, lower, upper, params)
         n, d = state.positions.shape
-        es = _algorithm(name, n, d)
+        es = _algorithm(algorithm, n, d)
         key, sub = jax.random.split(state.key)
-        inner = _fresh_inner(name, es, sub, _to_unit(state.positions, state), state.fitness)
+        inner = _fresh_inner(algorithm, es, es_params(es), sub, _to_unit(state.positions, state),
+                             state.fitness)
         return state._replace(key=key, inner=inner)
 
     def ask(state, params):
         n, d = state.positions.shape
-        es = _algorithm(name, n, d)
+        es = _algorithm(algorithm, n, d)
         key, sub = jax.random.split(state.key)
-        unit, inner = es.ask(sub, state.inner, _es_params(name, es))
+        unit, inner = es.ask(sub, state.inner, es_params(es))
         moved = _from_unit(unit, state).astype(state.positions.dtype)
         first = state.iteration == 0
         inner = jax.tree.map(lambda a, b: jnp.where(first, a, b), state.inner, inner)
@@ -112,17 +125,18 @@ def make_strategy(name: str) -> opt.Strategy:
     def tell(state, candidates, fitness, params):
         told = opt._tell(state, candidates, fitness, params)      # NaN -> +inf, best kept
         n, d = told.positions.shape
-        es = _algorithm(name, n, d)
+        es = _algorithm(algorithm, n, d)
         key, sub = jax.random.split(told.key)
         unit = _to_unit(told.positions, told)
         es_fitness = told.fitness.astype(jnp.result_type(float))
 
         def later(inner):
-            new, _ = es.tell(sub, unit, es_fitness, inner, _es_params(name, es))
+            new, _ = es.tell(sub, unit, es_fitness, inner, es_params(es))
             return new
 
         inner = lax.cond(state.iteration == 0,
-                         lambda inner: _fresh_inner(name, es, sub, unit, es_fitness),
+                         lambda inner: _fresh_inner(algorithm, es, es_params(es), sub, unit,
+                                                    es_fitness),
                          later, told.inner)
         return told._replace(key=key, inner=inner)
 
@@ -138,7 +152,7 @@ PSO = make_strategy("pso")
 DE = make_strategy("de")
 """Differential evolution (Storn & Price) rand-to-best/1/bin, evosax defaults (F 0.8, CR 0.9)."""
 
-DE_SEPARABLE_STRATEGY = make_strategy("de_separable")
+DE_SEPARABLE_STRATEGY = make_strategy("de", name="de_separable", **DE_SEPARABLE)
 """The same DE with Storn & Price's setting for separable objectives (CR 0.1, F 0.5): strong on
 Rastrigin-like problems, weaker than CMA-ES where the coordinates are coupled (Rosenbrock)."""
 

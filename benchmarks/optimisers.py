@@ -47,15 +47,16 @@ ESTABLISHED = ("cma_es", "pso", "de", "de_separable")
 
 
 def function_histories(name: str, fn_names: list[str], dim: int, population: int,
-                       iterations: int, runs: int, seed: int) -> tuple[dict, float, float]:
-    """Best-so-far histories {function: (T, runs)} of optimiser `name`: every (function, seed)
-    pair in one vmapped batch. Returns (histories, compile_s, run_s)."""
+                       iterations: int, runs: int, seed: int,
+                       strategy: opt.Strategy | None = None) -> tuple[dict, float, float]:
+    """Best-so-far histories {function: (T, runs)} of optimiser `name` (or of `strategy`): every
+    (function, seed) pair in one vmapped batch. Returns (histories, compile_s, run_s)."""
     fns = [functions.get_function(f) for f in fn_names]
 
     def objective(x, which):                                 # x (N, D), which: function index
         return jax.lax.switch(which, fns, x)
 
-    strategy = opt.get_strategy(name)
+    strategy = strategy or opt.get_strategy(name)
     params = dict(population=population, num_iterations=iterations)
     params = (opt.ALSSAParams(**params) if name in ("alssa", "alssa_corrected")
               else opt.SwarmParams(**params))

@@ -606,3 +606,12 @@ def test_de_separable_changes_few_coordinates_a_trial():
         kept[name] = float(jnp.mean(jnp.isclose(trial, parents, rtol=0, atol=1e-12)))
     assert evosax_strategies.DE_SEPARABLE["crossover_rate"] == 0.1
     assert kept["de_separable"] > 0.75 and kept["de"] < 0.25, kept
+
+
+def test_evosax_settings_are_checked():
+    from alssa_jax import evosax_strategies
+
+    with pytest.raises(ValueError, match="de: unknown setting.*crossover_rte.*allowed:.*crossover_rate"):
+        evosax_strategies.make_strategy("de", crossover_rte=0.1)
+    s = evosax_strategies.make_strategy("de", name="de_cr0", crossover_rate=0.0)
+    assert s.name == "de_cr0"
