@@ -30,6 +30,16 @@ def environment() -> dict:
     }
 
 
+def shown(path) -> str:
+    """path as printed: relative to the working directory when below it (logs that are committed
+    as records must hold no absolute paths)."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return path.name
+
+
 def write_record(name: str, record: dict, out_dir: str | None = None) -> Path:
     """Write record as JSON to benchmarks/results/<name>-<device>.json (and $OUT if set)."""
     dev = record["env"]["device"].split(":")[0]

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from alssa_jax.report import PAPER_TABLE3, PAPER_TABLE4, label  # noqa: E402
 from alssa_jax.rollout import get_engine, metrics_from_trajectory  # noqa: E402
 
-from _common import environment, write_record  # noqa: E402
+from _common import environment, shown, write_record  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     print("\n".join(lines))
     path = write_record("accuracy" + (f"-{args.tag}" if args.tag else ""), {"env": environment(), "config": args.config, "overrides": args.set,
                                      "rows": record})
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

@@ -47,7 +47,7 @@ from alssa_jax.config import Config, SimConfig  # noqa: E402
 from alssa_jax.registry import CONTROLLER_GAINS  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
-from _common import RESULTS, environment, table, write_record  # noqa: E402
+from _common import RESULTS, environment, shown, table, write_record  # noqa: E402
 
 DEFAULT_VARIANTS = "float32-concat,float64-concat,float32-dus,float64-dus"
 TRIVIAL = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant"}
@@ -299,7 +299,7 @@ def main(argv=None) -> int:
             for r in rows]
     print(table(flat, ["variant", "batch", "us_per_step", "kernels_per_step", "ops_total_optimised",
                        "ops_total_unoptimised", "n_exponential", "n_divide", "n_sine", "n_log", "compile_s"]))
-    print(f"wrote {save()}")
+    print(f"wrote {shown(save())}")
     return 0
 
 

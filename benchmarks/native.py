@@ -30,7 +30,7 @@ from alssa_jax import jaxpr_to_c, native_rollout  # noqa: E402
 from alssa_jax.config import Config, SimConfig  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
-from _common import environment, table, write_record  # noqa: E402
+from _common import environment, shown, table, write_record  # noqa: E402
 
 
 def _load() -> float:
@@ -182,7 +182,7 @@ def main(argv=None) -> int:
                        "us_per_arm_step_per_thread", "cpu_us_per_arm_step", "direct_arm_steps_per_s",
                        "direct_cpu_us_per_arm_step", "load_before", "load_after"]))
     print(table(builds, ["precision", "lanes", "trace_s", "emit_s", "cc_s", "c_lines", "load_before"]))
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

@@ -38,7 +38,7 @@ from alssa_jax.config import load_config, to_toml
 from alssa_jax.rollout import get_engine
 from alssa_jax.search import run_search, strategy_params
 
-from _common import RESULTS, environment, write_record  # noqa: E402
+from _common import RESULTS, environment, shown, write_record  # noqa: E402
 
 # value a run must reach for "evaluations to target" (functions); the tuning target is relative
 FUNCTION_TARGETS = {"sphere": 1e-6, "rastrigin": 10.0, "rosenbrock": 10.0, "ackley": 1e-3}
@@ -230,7 +230,7 @@ def main(argv=None) -> int:
     fig_path = (path.with_name(f"{path.stem}-{'-'.join((['functions'] if fn_names else []) + ran)}.png")
                 if args.merge else path.with_suffix(".png"))
     fig = stats.convergence_bands(bands, fig_path)
-    print(f"\nwrote {path} and {fig}")
+    print(f"\nwrote {shown(path)} and {shown(fig)}")
     return 0
 
 

@@ -43,7 +43,7 @@ from alssa_jax.reference import reference_rollout  # noqa: E402
 from alssa_jax.registry import CONTROLLER_GAINS, DYNAMICS, EXECUTORS, PRECISIONS  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
-from _common import compile_metrics, environment, table, write_record  # noqa: E402
+from _common import compile_metrics, environment, shown, table, write_record  # noqa: E402
 
 PROTOCOL_ARM_STEPS = 30 * 500 * 10_000
 METHOD_GROUPS = ("c", "numpy", "jax")
@@ -231,7 +231,7 @@ def main(argv=None) -> int:
     drift = extra.get("c_peer_rate_end_over_start")
     print(f"load average {load_start[0]:.2f} at the start, {os.getloadavg()[0]:.2f} at the end "
           f"({os.cpu_count()} cores)" + (f"; C peer rate at the end / at the start {drift:.3f}" if drift else "")
-          + f"; wrote {path}")
+          + f"; wrote {shown(path)}")
     return 0
 
 

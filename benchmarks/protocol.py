@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 from alssa_jax.search import iterations_to_within, run_search  # noqa: E402
 
-from _common import environment, table, write_record  # noqa: E402
+from _common import environment, shown, table, write_record  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     path = write_record(f"protocol-{tag}-T{rows[0]['iterations']}", record)
     print(table(rows, ["runs", "backend", "executor", "precision", "unroll", "compile_s", "run_s", "wall_s",
                        "arm_steps_per_s", "best_J_min", "best_J_mean"]))
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

@@ -27,7 +27,7 @@ from alssa_jax.controllers import default_gains
 from alssa_jax.refine import compiled_gradient, gradient_memory
 from alssa_jax.rollout import get_engine
 
-from _common import environment, write_record  # noqa: E402
+from _common import environment, shown, write_record  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
                       "temp = XLA temporaries (the stored residuals live there)",
               "rows": rows}
     path = write_record("refine-memory", record, args.out)
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

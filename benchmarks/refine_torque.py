@@ -32,7 +32,7 @@ from alssa_jax.objective import INFEASIBLE
 from alssa_jax.refine import gradient, refine_gains
 from alssa_jax.rollout import get_engine
 
-from _common import RESULTS, environment, write_record  # noqa: E402
+from _common import RESULTS, environment, shown, write_record  # noqa: E402
 
 CONTROLLER = "alssa_rbftsm"
 
@@ -126,7 +126,7 @@ def main(argv=None) -> int:
                       f"{row['peak_torque_after']:.4f} N m, {row['infeasible_iterates']} infeasible "
                       f"iterates, best at step {row['best_step']}, {r.seconds:.1f} s", flush=True)
     path = write_record(args.name, out, args.out)
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

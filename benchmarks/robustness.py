@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 from alssa_jax.controllers import default_gains  # noqa: E402
 from alssa_jax.report import label  # noqa: E402
 
-from _common import environment, write_record  # noqa: E402
+from _common import environment, shown, write_record  # noqa: E402
 
 SCALES = (0.6, 0.8, 1.0, 1.2)
 AMPLITUDES = (0.0, 0.5, 1.0)
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     path = write_record("robustness", {"env": environment(), "config": args.config, "overrides": args.set,
                                        "scales": SCALES, "amplitudes": AMPLITUDES, "tuned_gains": tuned,
                                        "objective": {k: v.tolist() for k, v in rows.items()}})
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 from alssa_jax.config import Config, SimConfig  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
-from _common import compile_metrics, environment, table, write_record  # noqa: E402
+from _common import compile_metrics, environment, shown, table, write_record  # noqa: E402
 
 
 def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
                 break
     path = save()
     print(table(rows, ["backend", "kernel_lanes", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

@@ -22,7 +22,7 @@ from alssa_jax.rollout import Engine  # noqa: E402
 from alssa_jax.search import run_search  # noqa: E402
 from alssa_jax.sharding import use_devices  # noqa: E402
 
-from _common import environment, table, write_record  # noqa: E402
+from _common import environment, shown, table, write_record  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
               "precision": cfg.sim.precision, "rows": rows}
     path = write_record("scaling", record)
     print(table(rows, ["devices", "compile_s", "run_s", "arm_steps_per_s", "speedup", "same_result", "note"]))
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

@@ -22,7 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import environment, table, write_record
+from _common import environment, shown, table, write_record
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     path = write_record("second-run", record)
     print(table(rows, ["config", "path", "run", "backend", "executor", "precision", "process_wall_s",
                        "search_compile_s", "search_run_s", "evaluation_s"]))
-    print(f"wrote {path}")
+    print(f"wrote {shown(path)}")
     return 0
 
 

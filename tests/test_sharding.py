@@ -28,13 +28,16 @@ with use_devices(4) as mesh:
     exe = engine.cache[("search", "alssa_rbftsm", "ssa", 2, 5, 3, (0, 1, 2, 3))][0]
     text = exe.as_text()
 # the one-kernel rollout goes through shard_map: same search on 1 and 4 devices
-fused = get_engine(Config(sim=SimConfig(horizon=0.05, backend="pallas"),
+# (float64, as every test: with XLA:CPU's fast math a float32 interpreted kernel may round one
+# ulp apart when the per-device program is fused differently)
+fused = get_engine(Config(sim=SimConfig(horizon=0.05, backend="pallas", precision="float64"),
                           search=SearchConfig(population=5, iterations=3, runs=2)))
 fused_single = run_search(fused, optimizer="ssa", seed=4, quiet=True)
 with use_devices(4):
     fused_sharded = run_search(fused, optimizer="ssa", seed=4, quiet=True)
 # the multi-lane kernel (rollouts are rows of its packed tiles): sharded evaluation
-lanes = get_engine(Config(sim=SimConfig(horizon=0.05, backend="pallas", kernel_lanes=8)))
+lanes = get_engine(Config(sim=SimConfig(horizon=0.05, backend="pallas", kernel_lanes=8,
+                                         precision="float64")))
 g = np.random.default_rng(0).uniform(0.5, 2.5, (21, 6))
 lanes_single = np.asarray(lanes.evaluate("alssa_rbftsm", g).objective)
 with use_devices(4):
