@@ -30,6 +30,16 @@ def environment() -> dict:
     }
 
 
+def config_or_exit(ap, path, overrides):
+    """load_config(path, overrides), or one line naming the bad input and exit 2 (no traceback)."""
+    from alssa_jax.config import ConfigError, load_config
+
+    try:
+        return load_config(path, overrides)
+    except ConfigError as exc:
+        ap.exit(2, f"{ap.prog}: {exc}\n")
+
+
 def shown(path) -> str:
     """path as printed: relative to the working directory when below it (logs that are committed
     as records must hold no absolute paths)."""

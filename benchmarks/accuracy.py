@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from alssa_jax.report import PAPER_TABLE3, PAPER_TABLE4, label  # noqa: E402
 from alssa_jax.rollout import get_engine, metrics_from_trajectory  # noqa: E402
 
-from _common import environment, shown, write_record  # noqa: E402
+from _common import config_or_exit, environment, shown, write_record  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -27,7 +27,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--tag", default="")
     args = ap.parse_args(argv)
-    cfg = aj.load_config(args.config, args.set)
+    cfg = config_or_exit(ap, args.config, args.set)
     engine = get_engine(cfg)
     rows = [("gftsm", None), ("rbf_fntsm", None), ("alssa_rbftsm", None),
             ("alssa_rbftsm", cfg.gains.paper_tuned)]

@@ -8,7 +8,7 @@ set -eu
 cd "$(dirname "$0")/.."
 tmp=$(mktemp -d)
 tar xzf "$1/gpu_session.tgz" -C "$tmp"
-cp "$tmp"/benchmarks/results/*-gpu.json benchmarks/results/ 2>/dev/null || true
+cp "$tmp"/benchmarks/results/*-gpu.json "$tmp"/benchmarks/results/*-gpu.png benchmarks/results/ 2>/dev/null || true
 for pair in paper-gpu-1:paper-gpu paper-gpu-2:paper-gpu-2 paper-gpu-lanes8:paper-gpu-lanes8 robust-gpu:robust-gpu; do
   src=${pair%%:*}; dst=${pair##*:}
   [ -d "$tmp/runs/$src" ] || continue

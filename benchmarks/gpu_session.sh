@@ -57,7 +57,17 @@ done
 # 5. issues 12/13: K = 1 vs K = 32 independent seeds in one batch (20 iterations: the ratio is the point)
 timeout $(left 505) python3 benchmarks/protocol.py --runs 1,32 --quiet --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
 save
-# 6. issue 13 item 6: the float32/float64 chain-scan step's HLO, kernels and their time
+# 6. issue 12: every optimiser x 30 seeds as one batch against one seed (goal <= 2x on the GPU), the
+#    paper's tuning problem at 1 s and T = 20 (without evosax on the device: the native optimisers)
+if [ "$(rem)" -gt 120 ]; then
+  opts=(); python3 -c "import evosax.algorithms" 2>/dev/null \
+    || opts=(--set 'search.optimizers=["alssa","ssa","alssa_corrected","random_search"]')
+  r=$(rem); timeout $(( r - 70 )) python3 benchmarks/optimisers.py --skip-functions --problems paper \
+    --set sim.horizon=1.0 --set search.iterations=20 --seed-timing all ${opts[@]+"${opts[@]}"} 2>&1 \
+    | grep -E "seeds vs 1 seed|^tuning:|wrote|Error|error" | tee -a runs_gpu.log
+  save
+fi
+# 7. issue 13 item 6: the float32/float64 chain-scan step's HLO, kernels and their time
 if [ "$(rem)" -gt 40 ]; then
   r=$(rem); timeout $(( r < 60 ? r : 60 )) python3 benchmarks/hlo_probe.py --max-seconds 35 2>&1 | tail -7 | tee -a runs_gpu.log
   save

@@ -3,7 +3,7 @@
     python benchmarks/optimisers.py --config configs/optimisers.toml [--out DIR] [--set k=v ...]
         [--functions sphere,rastrigin,rosenbrock,ackley] [--dim 10] [--fn-population 30]
         [--fn-iterations 200] [--skip-tuning] [--skip-functions] [--problems paper,torque_limited]
-        [--merge]
+        [--merge] [--seed-timing first|all]
 
 Functions: each optimiser runs `search.runs` seeds x the listed functions as ONE vmapped batch
 (float64, box [-5, 5]^D, optimum at functions.shift(D)); the tuning problem: `run_search` with
@@ -11,7 +11,8 @@ the config (its controller, optimizers, population, iterations, runs, horizon). 
 the table gives the median and quartiles of the final value, iterations to within 1 % of each
 run's final, evaluations to a target and a two-sided Mann-Whitney rank-sum test (p, A12) of
 each optimiser against the one with the lowest median. Also the wall time of `runs` seeds
-against one seed (same optimiser, tuning problem). Writes optimisers-<platform>.json and the
+against one seed (same optimiser, tuning problem; the first optimiser, or every one with
+--seed-timing all). Writes optimisers-<platform>.json and the
 convergence-band figure optimisers-<platform>.png to DIR (default benchmarks/results).
 --merge keeps what an earlier record there holds and replaces only the parts run now (each
 with its own "env_<part>"), e.g. `--skip-functions --problems torque_limited --merge` adds the
@@ -34,11 +35,11 @@ import numpy as np
 
 from alssa_jax import functions, stats
 from alssa_jax import optimizer as opt
-from alssa_jax.config import load_config, to_toml
+from alssa_jax.config import to_toml
 from alssa_jax.rollout import get_engine
 from alssa_jax.search import run_search, strategy_params
 
-from _common import RESULTS, environment, shown, write_record  # noqa: E402
+from _common import RESULTS, config_or_exit, environment, shown, write_record  # noqa: E402
 
 # value a run must reach for "evaluations to target" (functions); the tuning target is relative
 FUNCTION_TARGETS = {"sphere": 1e-6, "rastrigin": 10.0, "rosenbrock": 10.0, "ackley": 1e-3}
@@ -120,10 +121,12 @@ def main(argv=None) -> int:
                     help="tuning problems to run: paper, torque_limited (comma-separated)")
     ap.add_argument("--merge", action="store_true",
                     help="keep the earlier record's other parts (functions, problems not run)")
+    ap.add_argument("--seed-timing", choices=["first", "all"], default="first",
+                    help="time `runs` seeds against one seed for the first optimiser or for every one")
     ap.add_argument("--max-torque", type=float, default=9.53,
                     help="N m: the torque-limited tuning problem's objective.max_torque (0: skip it)")
     args = ap.parse_args(argv)
-    cfg = load_config(args.config, args.set)
+    cfg = config_or_exit(ap, args.config, args.set)
     names = list(cfg.search.optimizers) or [cfg.search.optimizer]
     runs = cfg.search.runs
     fn_names = [] if args.skip_functions else [f for f in args.functions.split(",") if f]
@@ -193,15 +196,19 @@ def main(argv=None) -> int:
         lowest = min(float(np.min(h)) for h in hists.values())
         target = lowest * (1 + TUNING_TARGET_REL)
         rows = stats.compare(hists, cfg.search.population, target=target)
-        one = run_search(engine, optimizer=names[0], runs=1, quiet=True)
         title = (f"tuning {cfg.search.controller} ({problem}), horizon {cfg.sim.horizon:g} s, "
                  f"N = {cfg.search.population}, T = {cfg.search.iterations}, {runs} seeds")
         print("\n" + stats.comparison_markdown(rows, title))
-        timing = {"optimizer": names[0], "runs": runs, "run_s": results[names[0]].run_seconds,
-                  "one_seed_run_s": one.run_seconds,
-                  "ratio": results[names[0]].run_seconds / one.run_seconds}
-        print(f"\n{runs} seeds vs 1 seed ({names[0]}, tuning): {timing['run_s']:.2f} s vs "
-              f"{timing['one_seed_run_s']:.2f} s = {timing['ratio']:.2f}x")
+        by_optimizer = {}
+        for name in (names if args.seed_timing == "all" else names[:1]):
+            one = run_search(engine, optimizer=name, runs=1, quiet=True)
+            by_optimizer[name] = {"runs": runs, "run_s": results[name].run_seconds,
+                                  "one_seed_run_s": one.run_seconds,
+                                  "ratio": results[name].run_seconds / one.run_seconds}
+            t = by_optimizer[name]
+            print(f"{runs} seeds vs 1 seed ({name}, tuning): {t['run_s']:.2f} s vs "
+                  f"{t['one_seed_run_s']:.2f} s = {t['ratio']:.2f}x", flush=True)
+        timing = {"optimizer": names[0], **by_optimizer[names[0]]}
         res = engine.resolution
         record[key] = {"problem": problem, "max_torque": list(pcfg.objective.max_torque),
                         "sim": {"backend": res.backend, "executor": res.executor,
@@ -212,7 +219,7 @@ def main(argv=None) -> int:
                             "iterations": cfg.search.iterations, "target": target, "rows": rows,
                             "compile_s": {n: r.compile_seconds for n, r in results.items()},
                             "run_s": {n: r.run_seconds for n, r in results.items()},
-                            "seeds_timing": timing,
+                            "seeds_timing": timing, "seeds_timing_by_optimizer": by_optimizer,
                             "best": {n: {"objective": float(np.min(r.best_objective)),
                                          "seed": int(r.seeds[int(np.argmin(r.best_objective))]),
                                          "gains": np.asarray(r.best_gains[int(np.argmin(r.best_objective))]).tolist()}

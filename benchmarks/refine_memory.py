@@ -22,12 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from alssa_jax.config import from_overrides, load_config
+from alssa_jax.config import from_overrides
 from alssa_jax.controllers import default_gains
 from alssa_jax.refine import compiled_gradient, gradient_memory
 from alssa_jax.rollout import get_engine
 
-from _common import environment, shown, write_record  # noqa: E402
+from _common import config_or_exit, environment, shown, write_record  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--run", action="store_true", help="also time one gradient evaluation")
     ap.add_argument("--out", help="directory for the JSON record")
     args = ap.parse_args(argv)
-    base = load_config(args.config, args.set) if args.config else from_overrides({}, args.set)
+    base = config_or_exit(ap, args.config, args.set) if args.config else from_overrides({}, args.set)
     modes = [c for c in args.checkpoints.split(",") if c]
     rows = []
     for k in (int(s) for s in args.steps.split(",") if s):

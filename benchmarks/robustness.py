@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 from alssa_jax.controllers import default_gains  # noqa: E402
 from alssa_jax.report import label  # noqa: E402
 
-from _common import environment, shown, write_record  # noqa: E402
+from _common import config_or_exit, environment, shown, write_record  # noqa: E402
 
 SCALES = (0.6, 0.8, 1.0, 1.2)
 AMPLITUDES = (0.0, 0.5, 1.0)
@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--gains", default="2.7,1.8,0.1,0.8,1.4,1.5", help="ALSSA-RBFTSM gains (default: the paper's)")
     ap.add_argument("--set", action="append", default=[])
     args = ap.parse_args(argv)
-    cfg = aj.load_config(args.config, args.set)
+    cfg = config_or_exit(ap, args.config, args.set)
     engine = aj.get_engine(cfg)
     grid = [(s, a) for s in SCALES for a in AMPLITUDES]
     base = engine.scenario()
