@@ -594,15 +594,37 @@ def overlap_compile() -> bool:
     return jax.default_backend() != "cpu" or (os.cpu_count() or 1) >= 8
 
 
+def _compile_side_by_side() -> bool:
+    """Whether the trajectories compile in parallel threads (beside a GPU search)."""
+    import jax
+
+    return jax.default_backend() != "cpu"
+
+
 def _precompile_trajectories(evaluator, names) -> threading.Thread:
-    """A daemon thread compiling each controller's float64 trajectory (Engine.compile_trajectory);
-    a failure is left for the real call to report."""
+    """A daemon thread that compiles each controller's float64 trajectory
+    (Engine.compile_trajectory). Beside a GPU search, one thread a controller: XLA compiles
+    without the GIL, so they run side by side (three took 6.5 s side by side against 7.9 s one
+    after another on this 2-core CPU, paper.toml's scan trajectories, nothing else running);
+    beside a CPU search, one after another, to leave the search its cores. A failure is left for
+    the real call to report."""
+    def one(name):
+        try:
+            evaluator.compile_trajectory(name)
+        except Exception:   # noqa: BLE001 (the trajectory call itself raises it again)
+            pass
+
     def work():
-        for name in names:
-            try:
-                evaluator.compile_trajectory(name)
-            except Exception:   # noqa: BLE001 (the trajectory call itself raises it again)
-                pass
+        if not _compile_side_by_side():
+            for name in names:
+                one(name)
+            return
+        threads = [threading.Thread(target=one, args=(name,), name=f"alssa-tune-compile-{name}",
+                                    daemon=True) for name in names]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
 
     thread = threading.Thread(target=work, name="alssa-tune-precompile", daemon=True)
     thread.start()

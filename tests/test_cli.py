@@ -144,18 +144,22 @@ def test_trajectory_compiled_ahead_is_not_compiled_again(short_cfg):
 
 
 def test_overlapped_compile_gives_the_same_result(tmp_path, monkeypatch):
-    """ALSSA_JAX_OVERLAP_COMPILE=1 (the trajectories compiled while the search runs) writes the
-    same gains and metrics as the sequential run."""
+    """ALSSA_JAX_OVERLAP_COMPILE=1 (the trajectories compiled while the search runs, one after
+    another or one thread a controller) writes the same gains and metrics as the sequential run."""
+    from alssa_jax import cli
+
     results = {}
-    for flag in ("0", "1"):
-        monkeypatch.setenv("ALSSA_JAX_OVERLAP_COMPILE", flag)
+    for flag in ("0", "1", "1-side-by-side"):
+        monkeypatch.setenv("ALSSA_JAX_OVERLAP_COMPILE", flag[0])
+        monkeypatch.setattr(cli, "_compile_side_by_side", lambda: flag.endswith("side"))
         out = tmp_path / f"run{flag}"
         assert main(["--config", str(SMOKE), "--out", str(out), "--quiet",
                      "--set", "search.iterations=1", "--set", "sim.horizon=0.1",
                      "--set", "report.figures=false"]) == 0
         results[flag] = json.loads((out / "result.json").read_text())
-    assert results["0"]["best_gains"] == results["1"]["best_gains"]
-    assert results["0"]["metrics"] == results["1"]["metrics"]
+    for flag in ("1", "1-side-by-side"):
+        assert results["0"]["best_gains"] == results[flag]["best_gains"]
+        assert results["0"]["metrics"] == results[flag]["metrics"]
 
 
 def test_import_alssa_jax_does_not_import_jax():
