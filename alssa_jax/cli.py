@@ -141,6 +141,10 @@ def _estimate_line(cfg, config_path: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # alssa-tune renders nothing with MuJoCo: without this, `import mujoco` loads glfw, whose
+    # import runs a Python subprocess (a library version check) that costs 0.3 s and, when a
+    # Ctrl-C during the import ends this process first, prints a BrokenPipeError traceback
+    os.environ.setdefault("MUJOCO_GL", "disable")
     args = _parser().parse_args(argv)
     state = _RunState()
     previous = _install_handlers(state)     # from here on a signal only sets state.stop

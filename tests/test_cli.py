@@ -162,6 +162,19 @@ def test_overlapped_compile_gives_the_same_result(tmp_path, monkeypatch):
         assert results["0"]["metrics"] == results[flag]["metrics"]
 
 
+def test_alssa_tune_does_not_load_glfw(tmp_path):
+    """MuJoCo's GL layer stays off (MUJOCO_GL=disable unless set): no glfw import, whose version
+    check subprocess printed a BrokenPipeError traceback when a Ctrl-C ended alssa-tune first."""
+    code = ("import sys; from alssa_jax.cli import main; "
+            f"rc = main(['--config', {str(SMOKE)!r}, '--out', {str(tmp_path / 'run')!r}, '--quiet', "
+            "'--set', 'search.iterations=1', '--set', 'sim.horizon=0.05', '--set', 'report.figures=false']); "
+            "assert rc == 0 and 'mujoco' in sys.modules and 'glfw' not in sys.modules, rc; print('ok')")
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**env, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
+
+
 def test_import_alssa_jax_does_not_import_jax():
     """The public names load lazily, so alssa-tune's signal handlers are set before JAX loads."""
     code = ("import sys, alssa_jax; assert 'jax' not in sys.modules; "
