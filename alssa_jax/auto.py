@@ -11,8 +11,9 @@ executor; the kernel and native executors need the chain backend). Gradient refi
 (search.refine_steps > 0) needs a differentiable executor, so auto then picks the scan.
 
 The final evaluation (the three trajectories, tables and figures) always runs in float64:
-`evaluation_config` is the resolved config with precision float64 and, unless the search ran
-native C (whose trajectory mode is C too), the scan executor.
+`evaluation_config` is the resolved config with precision float64 and the native executor
+(compiled C on the host CPU) when the search ran native C, or ran the one-kernel rollout on a GPU
+host with a C compiler; otherwise the scan executor.
 
 Public API
 ----------
@@ -112,9 +113,15 @@ def resolve(cfg: Config) -> tuple[Config, Resolution]:
 
 def evaluation_config(cfg: Config) -> Config:
     """The resolved config the final evaluation runs: float64; the native executor kept (its
-    trajectory mode is compiled C too), otherwise the scan (the trajectory mode of kernel/scan)."""
+    trajectory mode is compiled C too); after a one-kernel search on a GPU host with a C
+    compiler, native too (the trajectories are single rollouts: on the host CPU in compiled C
+    each is milliseconds, where a float64 scan on the GPU is latency-bound, ~50 us a step, and
+    compiles for seconds); otherwise the scan (the trajectory mode of kernel/scan)."""
     cfg, _ = resolve(cfg)
-    executor = "native" if cfg.sim.executor == "native" else "scan"
+    native = cfg.sim.executor == "native" or (
+        cfg.sim.executor == "kernel" and cfg.sim.backend == "chain"
+        and platform() in GPU_PLATFORMS and _c_compiler() is not None)
+    executor = "native" if native else "scan"
     if (cfg.sim.precision, cfg.sim.executor) == ("float64", executor):
         return cfg
     return cfg.replace(sim=dataclasses.replace(cfg.sim, precision="float64", executor=executor))

@@ -61,10 +61,18 @@ def test_cpu_without_a_compiler_is_chain_scan_float32(host):
     assert sim_of(auto.evaluation_config(Config())) == ("chain", "scan", "float64")
 
 
-def test_gpu_is_chain_kernel_float32_and_evaluates_in_float64_on_the_scan(host):
+def test_gpu_is_chain_kernel_float32_and_evaluates_in_float64_in_c_on_the_host(host):
     host("gpu")
     cfg, why = auto.resolve(Config())
     assert sim_of(cfg) == ("chain", "kernel", "float32") and "GPU" in why.reason
+    assert sim_of(auto.evaluation_config(Config())) == ("chain", "native", "float64")
+    # an explicit scan search evaluates on the scan, as on a CPU
+    scan = Config(sim=SimConfig(executor="scan"))
+    assert sim_of(auto.evaluation_config(scan)) == ("chain", "scan", "float64")
+
+
+def test_gpu_without_a_compiler_evaluates_in_float64_on_the_scan(host):
+    host("gpu", compiler=False)
     assert sim_of(auto.evaluation_config(Config())) == ("chain", "scan", "float64")
 
 
