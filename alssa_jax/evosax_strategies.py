@@ -1,4 +1,4 @@
-"""Established optimisers from evosax 0.3 (CMA-ES, PSO, DE and a DE preset) behind alssa_jax's Strategy interface.
+"""Established optimisers from evosax 0.3 (CMA-ES, PSO, DE, a DE preset) as alssa_jax Strategies.
 
     state = strategy.init(key, lower, upper, params)           # params: optimizer.SwarmParams
     candidates, state = strategy.ask(state, params)            # (N, D), inside the box
@@ -96,7 +96,8 @@ def make_strategy(algorithm: str, *, name: str | None = None, **settings) -> opt
         raise ValueError(f"unknown evosax strategy {algorithm!r}; allowed: {', '.join(_CLASSES)}")
     name = name or algorithm
     if settings:
-        fields = _algorithm(algorithm, max(_MIN_POPULATION[algorithm], 4), 1).default_params.__dataclass_fields__
+        probe = _algorithm(algorithm, max(_MIN_POPULATION[algorithm], 4), 1)
+        fields = probe.default_params.__dataclass_fields__
         unknown = sorted(set(settings) - set(fields))
         if unknown:
             raise ValueError(f"{algorithm}: unknown setting(s) {', '.join(unknown)}; allowed: "
