@@ -66,6 +66,13 @@ def _c_compiler() -> str | None:
         return None
 
 
+def _c_toolchain_works() -> bool:
+    """A C compiler that builds the native executor's OpenMP shared objects here."""
+    from .native_rollout import toolchain_works
+
+    return _c_compiler() is not None and toolchain_works()
+
+
 def resolve(cfg: Config) -> tuple[Config, Resolution]:
     """cfg with sim.backend / executor / precision "auto" replaced by this host's fastest
     validated choice (explicit values kept), and the Resolution saying what and why."""
@@ -120,7 +127,7 @@ def evaluation_config(cfg: Config) -> Config:
     cfg, _ = resolve(cfg)
     native = cfg.sim.executor == "native" or (
         cfg.sim.executor == "kernel" and cfg.sim.backend == "chain"
-        and platform() in GPU_PLATFORMS and _c_compiler() is not None)
+        and platform() in GPU_PLATFORMS and _c_toolchain_works())
     executor = "native" if native else "scan"
     if (cfg.sim.precision, cfg.sim.executor) == ("float64", executor):
         return cfg

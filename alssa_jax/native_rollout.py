@@ -21,6 +21,7 @@ build(plant, controller, task, dtype, lanes=None)  the compiled rollout (NativeF
 load(closed_jaxpr, lanes=None)                  any supported jaxpr compiled (NativeFunction)
 lanes_for(dtype, lanes=None)                    rollouts a vector call runs (0: scalar C)
 compiler()                                      the C compiler command, or ConfigError
+toolchain_works()                               whether it builds an OpenMP shared object here
 cache_dir()                                     where sources and shared objects are kept
 """
 
@@ -139,6 +140,27 @@ def compile_c(source: str) -> tuple[Path, float]:
         (directory / f"rollout-{key}.c").write_text(source)
         os.replace(out, so)                      # atomic: concurrent builders agree
     return so, time.perf_counter() - start
+
+
+_PROBE = """#include <math.h>
+#include <omp.h>
+int alssa_probe(double x) {
+    int n = 0;
+    #pragma omp parallel reduction(+:n)
+    n += (int)floor(x);
+    return n;
+}
+"""
+
+
+def toolchain_works() -> bool:
+    """Whether compiler() builds an OpenMP shared object with CFLAGS here: a tiny probe, compiled
+    once into the cache (a later call is a file lookup). False instead of an error."""
+    try:
+        compile_c(_PROBE)
+    except (ConfigError, RuntimeError, OSError):
+        return False
+    return True
 
 
 ROLLOUTS = {"metrics": rollout_metrics, "trajectory": rollout_trajectory}

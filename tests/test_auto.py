@@ -169,3 +169,17 @@ def test_a_second_load_finds_the_shared_object_without_emitting_the_c(monkeypatc
     monkeypatch.setattr(jaxpr_to_c, "emit_c", emit)
     again = native_rollout.load(closed)
     assert again.path == first.path and again.compile_seconds > 0.0
+
+
+def test_gpu_with_a_broken_toolchain_evaluates_on_the_scan(host, monkeypatch):
+    """A compiler that cannot build the OpenMP probe keeps the GPU evaluation on the scan."""
+    host("gpu")
+    monkeypatch.setattr(native_rollout, "CFLAGS", (*native_rollout.CFLAGS, "-fno-such-flag-x"))
+    native_rollout._toolchain_id.cache_clear()            # the flags are part of the toolchain id
+    try:
+        assert not native_rollout.toolchain_works()
+        assert sim_of(auto.evaluation_config(Config())) == ("chain", "scan", "float64")
+    finally:
+        monkeypatch.undo()
+        native_rollout._toolchain_id.cache_clear()
+    assert native_rollout.toolchain_works()
