@@ -59,10 +59,14 @@ timeout $(left 505) python3 benchmarks/protocol.py --runs 1,32 --quiet --set sea
 save
 # 6. issue 12: every optimiser x 30 seeds as one batch against one seed (goal <= 2x on the GPU), the
 #    paper's tuning problem at 1 s and T = 20 (without evosax on the device: the native optimisers)
-if [ "$(rem)" -gt 120 ]; then
-  opts=(); python3 -c "import evosax.algorithms" 2>/dev/null \
-    || opts=(--set 'search.optimizers=["alssa","ssa","alssa_corrected","random_search"]')
-  r=$(rem); timeout $(( r - 70 )) python3 benchmarks/optimisers.py --skip-functions --problems paper \
+#    (under 150 s left: four of them; the record is written at the end, so the timeout keeps a margin)
+if [ "$(rem)" -gt 75 ]; then
+  if python3 -c "import evosax.algorithms" 2>/dev/null; then
+    opts=(); [ "$(rem)" -lt 150 ] && opts=(--set 'search.optimizers=["alssa","ssa","cma_es","de"]')
+  else
+    opts=(--set 'search.optimizers=["alssa","ssa","alssa_corrected","random_search"]')
+  fi
+  r=$(rem); timeout $(( r - 20 )) python3 benchmarks/optimisers.py --skip-functions --problems paper \
     --set sim.horizon=1.0 --set search.iterations=20 --seed-timing all ${opts[@]+"${opts[@]}"} 2>&1 \
     | grep -E "seeds vs 1 seed|^tuning:|wrote|Error|error" | tee -a runs_gpu.log
   save
