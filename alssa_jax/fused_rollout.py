@@ -39,6 +39,7 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
@@ -60,6 +61,8 @@ OUT_ROWS = 32       # packed outputs: J, steady mean (6), steady max (6), variat
 LANE_BLOCK = 4      # rollouts per kernel instance: 4 x 8 lanes = one warp, one joint per thread
 LANE_IN = 4 * LANE_WIDTH    # packed columns: gains (<= 6) at 0, q0 at 8, qdot0 at 16, SCALAR_FIELDS at 24
 LANE_OUT = 8 * LANE_WIDTH   # J at 0, diverged at 1; steady mean, steady max, variation, peak at 8, 16, 24, 32
+GAIN_ROWS = 8       # packed inputs with a fixed scenario: the gains only (<= 6), padded
+TAKES_FIXED_SCENARIO = True   # make_metrics_fn(..., fixed_scenario=): the scenario baked in as constants
 
 
 def per_joint_metrics(plant: Plant, controller: Controller, task: Task, gains,
@@ -98,15 +101,26 @@ def _place(out, value, i: int, axis: int):
 # thread, which Triton then carries into the time loop (9x the instructions, measured). Counts and
 # seconds: benchmarks/results/kernel-sass-blockio-cpu.json.
 
-def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task):
+def _fixed_scenario(fixed, joint, scalar):
+    """The fixed scenario (numpy values, completed) in a kernel's layout, as constants:
+    joint(values (6,)) builds a joint vector, scalar(value) a per-rollout value."""
+    return Scenario(joint(fixed.initial_position), joint(fixed.initial_velocity),
+                    **{f: scalar(float(getattr(fixed, f))) for f in SCALAR_FIELDS})
+
+
+def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task, fixed=None):
     """One block of rollouts, the whole horizon (per_joint_metrics on the block's tile)."""
     row = lambda i: in_ref[i, :]
     num_gains = len(controller.gain_names)
     gains = controller.gains_type(*(row(i) for i in range(num_gains)))
     o = num_gains
-    scenario = Scenario(PerJoint(row(o + i) for i in range(N)),
-                        PerJoint(row(o + N + i) for i in range(N)),
-                        **{f: row(o + 2 * N + j) for j, f in enumerate(SCALAR_FIELDS)})
+    if fixed is None:
+        scenario = Scenario(PerJoint(row(o + i) for i in range(N)),
+                            PerJoint(row(o + N + i) for i in range(N)),
+                            **{f: row(o + 2 * N + j) for j, f in enumerate(SCALAR_FIELDS)})
+    else:
+        const = lambda v: jnp.full(in_ref.shape[1:], v, in_ref.dtype)
+        scenario = _fixed_scenario(fixed, lambda v6: PerJoint(const(float(v)) for v in v6), const)
     m = per_joint_metrics(plant, controller, task, gains, scenario)
     outputs = ([m.objective, *m.steady_mean_error, *m.steady_max_error, *m.torque_variation,
                 *m.peak_torque, jnp.where(m.diverged, 1.0, 0.0).astype(m.objective.dtype)])
@@ -116,15 +130,27 @@ def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task
     out_ref[...] = out
 
 
-def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task):
+def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task,
+                  fixed=None):
     """One block of LANE_BLOCK rollouts (rows), the whole horizon, joints across the lanes."""
     w = LANE_WIDTH
-    tiles = [in_ref[:, k * w:(k + 1) * w] for k in range(LANE_IN // w)]   # (LANE_BLOCK, w) each
-    gains = controller.gains_type(*(_column(tiles[0], i, 1) for i in range(len(controller.gain_names))))
-    scenario = Scenario(Lanes(tiles[1]), Lanes(tiles[2]),
-                        **{f: _column(tiles[3], j, 1) for j, f in enumerate(SCALAR_FIELDS)})
-    m = per_joint_metrics(plant, controller, task, gains, scenario)
     rows = out_ref.shape[0]
+    tiles = [in_ref[:, k * w:(k + 1) * w] for k in range(in_ref.shape[1] // w)]   # (rows, w) each
+    gains = controller.gains_type(*(_column(tiles[0], i, 1) for i in range(len(controller.gain_names))))
+    if fixed is None:
+        scenario = Scenario(Lanes(tiles[1]), Lanes(tiles[2]),
+                            **{f: _column(tiles[3], j, 1) for j, f in enumerate(SCALAR_FIELDS)})
+    else:
+        lane = jax.lax.broadcasted_iota(jnp.int32, (rows, w), 1)
+
+        def joint(v6):                    # joint j's value in lane j, 0 in the padding lanes
+            tile = jnp.zeros((rows, w), in_ref.dtype)
+            for j, v in enumerate(v6):
+                tile = jnp.where(lane == j, jnp.asarray(float(v), in_ref.dtype), tile)
+            return Lanes(tile)
+        scenario = _fixed_scenario(fixed, joint,
+                                   lambda v: jnp.full((rows, 1), v, in_ref.dtype))
+    m = per_joint_metrics(plant, controller, task, gains, scenario)
     out = jnp.zeros((rows, LANE_OUT // w, w), m.objective.dtype)
     head = _place(_place(jnp.zeros((rows, w), out.dtype), m.objective, 0, 1),
                   jnp.where(m.diverged, 1.0, 0.0).astype(out.dtype), 1, 1)
@@ -139,13 +165,17 @@ def _compiler_params():
 
 
 def _rows_packing(gains, scenarios):
-    """kernel_lanes = 1: fields are rows, rollouts columns (coalesced per-field loads)."""
+    """kernel_lanes = 1: fields are rows, rollouts columns (coalesced per-field loads); with no
+    scenarios (a fixed one) the gains only."""
     batch, dtype = gains[0].shape[0], gains[0].dtype
-    rows = (gains + [scenarios.initial_position[:, i] for i in range(N)]
-            + [scenarios.initial_velocity[:, i] for i in range(N)]
-            + [getattr(scenarios, f) for f in SCALAR_FIELDS])
+    rows = list(gains)
+    if scenarios is not None:
+        rows += ([scenarios.initial_position[:, i] for i in range(N)]
+                 + [scenarios.initial_velocity[:, i] for i in range(N)]
+                 + [getattr(scenarios, f) for f in SCALAR_FIELDS])
     rows = [jnp.broadcast_to(jnp.asarray(r, dtype), (batch,)) for r in rows]
-    packed = jnp.stack(rows + [jnp.zeros_like(rows[0])] * (IN_ROWS - len(rows)))
+    height = IN_ROWS if scenarios is not None else GAIN_ROWS
+    packed = jnp.stack(rows + [jnp.zeros_like(rows[0])] * (height - len(rows)))
 
     def unpack(out):
         cols = lambda lo: out[lo:lo + N].T
@@ -155,18 +185,20 @@ def _rows_packing(gains, scenarios):
 
 
 def _lanes_packing(gains, scenarios):
-    """kernel_lanes = 8: rollouts are rows; fields columns in groups of LANE_WIDTH."""
+    """kernel_lanes = 8: rollouts are rows; fields columns in groups of LANE_WIDTH; with no
+    scenarios (a fixed one) the gains' group only."""
     batch, dtype = gains[0].shape[0], gains[0].dtype
     zero = jnp.zeros((batch,), dtype)
-    cols = [zero] * LANE_IN
     w = LANE_WIDTH
+    cols = [zero] * (LANE_IN if scenarios is not None else w)
     for i, g in enumerate(gains):
         cols[i] = g
-    for j in range(N):
-        cols[w + j] = scenarios.initial_position[:, j]
-        cols[2 * w + j] = scenarios.initial_velocity[:, j]
-    for j, f in enumerate(SCALAR_FIELDS):
-        cols[3 * w + j] = getattr(scenarios, f)
+    if scenarios is not None:
+        for j in range(N):
+            cols[w + j] = scenarios.initial_position[:, j]
+            cols[2 * w + j] = scenarios.initial_velocity[:, j]
+        for j, f in enumerate(SCALAR_FIELDS):
+            cols[3 * w + j] = getattr(scenarios, f)
     cols = [jnp.broadcast_to(jnp.asarray(c, dtype), (batch,)) for c in cols]
     packed = jnp.stack(cols, axis=1)
 
@@ -177,7 +209,7 @@ def _lanes_packing(gains, scenarios):
 
 
 def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, *, mesh=None,
-                    interpret: bool | None = None):
+                    interpret: bool | None = None, fixed_scenario: Scenario | None = None):
     """The batched metrics rollout of `controller` as one kernel launch.
 
     Returns fn(gains, scenarios) -> Metrics, with a gains pytree of (B,) leaves and a batched
@@ -185,6 +217,9 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     "batch") to shard the batch over, fixed here so that it is part of what a jit of fn caches
     (None: one device). interpret: run Pallas' interpreter (default: whenever the default
     backend is not a GPU). cfg.sim.kernel_lanes picks the variant (1 or 8; None cfg: 1).
+    fixed_scenario: one rollout's Scenario of concrete values, the same for every rollout (a
+    nominal search), baked into the kernel as constants: fn(gains, None). It reads only the
+    gains then (6 or 1 memory operations instead of 24 or 4: a shorter Triton compile).
     """
     if not plant.backend.per_joint:
         raise ConfigError(f"sim.executor = 'kernel' needs a dynamics backend with the per-joint "
@@ -192,17 +227,22 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     lanes = 1 if cfg is None else cfg.sim.kernel_lanes     # checked by SimConfig
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
+    fixed = None
+    if fixed_scenario is not None:
+        fixed = complete_scenario(plant, jax.tree_util.tree_map(np.asarray, fixed_scenario))
     if lanes == 1:      # axis: the batch axis of the packed tiles
-        body, pack, axis, in_block, out_block = (_kernel, _rows_packing, 1, (IN_ROWS, BLOCK),
-                                                 (OUT_ROWS, BLOCK))
+        body, pack, axis = _kernel, _rows_packing, 1
+        in_block, out_block = (IN_ROWS if fixed is None else GAIN_ROWS, BLOCK), (OUT_ROWS, BLOCK)
     else:
-        body, pack, axis, in_block, out_block = (_lanes_kernel, _lanes_packing, 0,
-                                                 (LANE_BLOCK, LANE_IN), (LANE_BLOCK, LANE_OUT))
+        body, pack, axis = _lanes_kernel, _lanes_packing, 0
+        in_block = (LANE_BLOCK, LANE_IN if fixed is None else LANE_WIDTH)
+        out_block = (LANE_BLOCK, LANE_OUT)
     block, out_w = in_block[axis], out_block[1 - axis]
     index = (lambda b: (0, b)) if axis == 1 else (lambda b: (b, 0))
 
     def call(packed):
-        kernel = functools.partial(body, plant=plant, controller=controller, task=task)
+        kernel = functools.partial(body, plant=plant, controller=controller, task=task,
+                                   fixed=fixed)
         width = packed.shape[axis]
         out_shape = (out_w, width) if axis == 1 else (width, out_w)
         with warnings.catch_warnings():   # JAX 0.11 warns at every Triton lowering
@@ -217,9 +257,13 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
                 name=f"fused_rollout_{controller.name}" + ("" if lanes == 1 else f"_lanes{lanes}"))(packed)
 
     def fn(gains, scenarios) -> Metrics:
+        if (scenarios is None) != (fixed is not None):
+            raise ValueError("fused_rollout: pass scenarios=None exactly when the kernel was built "
+                             "with a fixed_scenario")
         leaves = list(gains)
         batch = leaves[0].shape[0]
-        packed, unpack = pack(leaves, complete_scenario(plant, scenarios))
+        packed, unpack = pack(leaves, None if fixed is not None
+                              else complete_scenario(plant, scenarios))
         per_call = block * (1 if mesh is None else mesh.size)
         width = -(-batch // per_call) * per_call
         pad = [(0, 0), (0, 0)]
@@ -237,18 +281,21 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     return fn
 
 
-def lower_for_gpu(engine, controller: str, batch: int = BLOCK):
+def lower_for_gpu(engine, controller: str, batch: int = BLOCK, *, fixed_scenario: bool = False):
     """The kernel rollout of `controller` (unit gains, default scenario) lowered for CUDA.
 
     Works on a host without a GPU: what a GPU build would compile (jax.stages.Lowered).
+    fixed_scenario: bake the config's scenario in (make_metrics_fn's fixed_scenario).
     """
-    fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, engine.cfg,
-                         interpret=False)
     with engine.precision():
+        fixed = engine.scenario() if fixed_scenario else None
+        fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, engine.cfg,
+                             interpret=False, fixed_scenario=fixed)
         gains = engine.gains(controller, jnp.ones((batch, len(engine.controllers[controller].gain_names))))
-        scenarios = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch, *x.shape)),
-                                           engine.scenario())
+        scenarios = None if fixed_scenario else jax.tree_util.tree_map(
+            lambda x: jnp.broadcast_to(x, (batch, *x.shape)), engine.scenario())
         return jax.jit(fn).trace(gains, scenarios).lower(lowering_platforms=("cuda",))
 
 
-__all__ = ["make_metrics_fn", "lower_for_gpu", "per_joint_metrics", "BLOCK", "LANE_BLOCK"]
+__all__ = ["make_metrics_fn", "lower_for_gpu", "per_joint_metrics", "BLOCK", "LANE_BLOCK",
+           "TAKES_FIXED_SCENARIO"]

@@ -162,10 +162,21 @@ def scenario_metrics(engine: Engine, controller: str, scenarios=None, *, metrics
     of the batched `scenarios` (default `scenario_batch(engine)`), evaluated as ONE batch of
     B x S rollouts (candidate-major). Pure JAX, for compiled code. metrics: the batched rollout
     (gains (B S,), scenarios (B S,)) -> Metrics (default the engine's executor)."""
-    metrics = engine.metrics_fn(controller) if metrics is None else metrics
     ctrl = engine.controllers[controller]
     scenarios = scenario_batch(engine) if scenarios is None else scenarios
     s = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    if metrics is None and s == 1 and engine.takes_fixed_scenario:
+        # one scenario for every candidate (a nominal search): the kernel builds it in
+        one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], scenarios)
+        fixed = engine.metrics_fn(controller, fixed_scenario=one)
+
+        def evaluate_fixed(flat_gains):
+            b = flat_gains.shape[0]
+            out = fixed(ctrl.gains(constrain_batch(flat_gains)), None)
+            return jax.tree_util.tree_map(lambda x: x.reshape(b, 1, *x.shape[1:]), out)
+
+        return evaluate_fixed
+    metrics = engine.metrics_fn(controller) if metrics is None else metrics
 
     def evaluate(flat_gains):
         b, d = flat_gains.shape

@@ -121,11 +121,23 @@ class Engine:
                 return jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), params)
             return ctrl.gains(jnp.asarray(params, self.dtype))
 
-    def metrics_fn(self, name: str):
+    def metrics_fn(self, name: str, *, fixed_scenario: Scenario | None = None):
         """Pure (gains batch, scenario batch) -> Metrics batch; not jitted. Trace it in this
-        engine's precision. Built for the device mesh current now (`sharding.use_devices`)."""
+        engine's precision. Built for the device mesh current now (`sharding.use_devices`).
+        fixed_scenario (only where `takes_fixed_scenario`): one rollout's concrete Scenario for
+        every rollout, built in; the function is then called with scenarios None."""
+        extra = {}
+        if fixed_scenario is not None:
+            if not self.takes_fixed_scenario:
+                raise ValueError(f"executor {self.cfg.sim.executor!r} takes no fixed_scenario")
+            extra["fixed_scenario"] = fixed_scenario
         return self.executor.make_metrics_fn(self.plant, self.controllers[name], self.task,
-                                             self.cfg, mesh=current_mesh())
+                                             self.cfg, mesh=current_mesh(), **extra)
+
+    @property
+    def takes_fixed_scenario(self) -> bool:
+        """Whether the executor builds a fixed scenario into its rollout (the kernel does)."""
+        return bool(getattr(self.executor, "TAKES_FIXED_SCENARIO", False))
 
     def _jit(self, kind: str, name: str):
         mesh = current_mesh()

@@ -3,10 +3,12 @@
     pip install triton==3.5.0          # its compiler, ptxas and cuobjdump; no GPU needed
     python benchmarks/kernel_sass.py [--precision float32,float64] [--integrator euler]
         [--controller alssa_rbftsm] [--arch 90] [--kernel-lanes 1,8] [--tag lanes]
+        [--fixed-scenario]
 
 Lowers the kernel for CUDA (as the GPU run would), compiles its Triton IR with the pip Triton for
 sm_<arch>, and reports per precision and kernel variant (sim.kernel_lanes: 1 = a rollout a thread,
-8 = a joint a thread): Triton compile seconds on this host, registers and spill bytes
+8 = a joint a thread; --fixed-scenario: the config's scenario built in, as a nominal search
+runs it): Triton compile seconds on this host, registers and spill bytes
 per thread (ptxas -v), and the SASS instructions of the time-step loop, by opcode. The GPU's own
 XLA bundles another Triton, so its compile time and code can differ. Writes
 benchmarks/results/kernel-sass[-<tag>]-<platform>.json.
@@ -32,7 +34,8 @@ from alssa_jax.rollout import Engine  # noqa: E402
 from _common import environment, table, write_record  # noqa: E402
 
 
-def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1) -> str:
+def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1,
+                fixed: bool = False) -> str:
     """The kernel's Triton IR (text) as JAX lowers it for CUDA."""
     from jax._src.pallas.triton import pallas_call_registration as registration
 
@@ -48,7 +51,7 @@ def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1
     try:
         cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
                                    integrator=integrator, kernel_lanes=lanes))
-        lower_for_gpu(Engine(cfg), controller)
+        lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed)
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
     (text,) = captured
@@ -69,7 +72,8 @@ def loop_profile(sass: str) -> dict:
             "kernel_instructions": len(ins)}
 
 
-def measure(precision: str, integrator: str, controller: str, arch: int, lanes: int = 1) -> dict:
+def measure(precision: str, integrator: str, controller: str, arch: int, lanes: int = 1,
+            fixed: bool = False) -> dict:
     import triton
     from triton.backends.compiler import GPUTarget
 
@@ -78,7 +82,7 @@ def measure(precision: str, integrator: str, controller: str, arch: int, lanes: 
         previous_cache = os.environ.get("TRITON_CACHE_DIR")
         os.environ["TRITON_CACHE_DIR"] = tmp        # time a cold compile, as on a fresh GPU host
         src = Path(tmp) / "kernel.ttir"
-        src.write_text(kernel_ttir(precision, integrator, controller, lanes))
+        src.write_text(kernel_ttir(precision, integrator, controller, lanes, fixed))
         t0 = time.perf_counter()
         try:
             kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
@@ -98,7 +102,7 @@ def measure(precision: str, integrator: str, controller: str, arch: int, lanes: 
                               capture_output=True, text=True, check=True).stdout
     num = lambda pattern: int(re.search(pattern, info).group(1))
     return {"precision": precision, "integrator": integrator, "controller": controller,
-            "kernel_lanes": lanes,
+            "kernel_lanes": lanes, "fixed_scenario": fixed,
             "arch": f"sm_{arch}", "triton": triton.__version__,
             "triton_compile_s": round(compile_s, 1), "registers": num(r"Used (\d+) registers"),
             "spill_store_bytes": num(r"(\d+) bytes spill stores"),
@@ -113,6 +117,8 @@ def main() -> None:
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--kernel-lanes", default="1", help="sim.kernel_lanes values, e.g. 1,8")
     ap.add_argument("--tag", default="", help="record name suffix: kernel-sass-<tag>")
+    ap.add_argument("--fixed-scenario", action="store_true",
+                    help="also the kernels with the scenario built in (a nominal search's)")
     args = ap.parse_args()
     try:
         import triton  # noqa: F401
@@ -121,11 +127,13 @@ def main() -> None:
     rows = []
     name = "kernel-sass" + (f"-{args.tag}" if args.tag else "")
     for lanes in (int(x) for x in args.kernel_lanes.split(",")):
-        for precision in args.precision.split(","):
-            rows.append(measure(precision, args.integrator, args.controller, args.arch, lanes))
-            print(rows[-1], flush=True)
-            write_record(name, {"env": environment(), "rows": rows})
-    print(table(rows, ["kernel_lanes", "precision", "integrator", "triton_compile_s", "registers",
+        for fixed in ((False, True) if args.fixed_scenario else (False,)):
+            for precision in args.precision.split(","):
+                rows.append(measure(precision, args.integrator, args.controller, args.arch, lanes,
+                                    fixed))
+                print(rows[-1], flush=True)
+                write_record(name, {"env": environment(), "rows": rows})
+    print(table(rows, ["kernel_lanes", "fixed_scenario", "precision", "integrator", "triton_compile_s", "registers",
                        "spill_store_bytes", "loop_instructions", "loop_local_memory_ops"]))
 
 

@@ -138,3 +138,38 @@ def test_kernel_needs_a_per_joint_backend():
     engine = get_engine(Config(sim=SimConfig(horizon=0.01, backend="mjx", executor="kernel")))
     with pytest.raises(ConfigError, match="sim.executor = 'kernel' needs .* sim.backend is 'mjx'"):
         engine.metrics_fn("gftsm")
+
+
+@pytest.mark.parametrize("lanes, batch", [(1, BLOCK + 3), (8, 2 * LANE_BLOCK - 1)])
+def test_fixed_scenario_kernel_equals_the_passed_scenario(lanes, batch):
+    """A scenario built into the kernel as constants (a nominal search's) gives the metrics of
+    the same scenario passed to every rollout; each joint's initial state in its own place."""
+    from alssa_jax.fused_rollout import make_metrics_fn
+    from alssa_jax.types import Scenario
+
+    engine = get_engine(_cfg("pallas", lanes=lanes, horizon=0.1))
+    name = "alssa_rbftsm"
+    one = Scenario(np.linspace(-0.05, 0.08, 6), np.linspace(0.02, -0.03, 6), np.float64(0.7),
+                   np.float64(1.3), disturbance_frequency=np.float64(2.0),
+                   viscous_friction=np.float64(0.4), coulomb_friction=np.float64(0.2),
+                   payload_mass=np.float64(0.5))
+    g = _gains(name, _cfg("chain"), batch)
+    with engine.precision():
+        gains = engine.gains(name, g)
+        passed = make_metrics_fn(engine.plant, engine.controllers[name], engine.task, engine.cfg)
+        fixed = make_metrics_fn(engine.plant, engine.controllers[name], engine.task, engine.cfg,
+                                fixed_scenario=one)
+        batched = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch, *np.shape(x))), one)
+        ref = jax.jit(passed)(gains, batched)
+        out = jax.jit(fixed)(gains, None)
+        with pytest.raises(ValueError, match="scenarios=None exactly when"):
+            fixed(gains, batched)
+    assert np.isfinite(np.asarray(out.objective)).sum() == batch - 1
+    assert_metrics_close(ref, out, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("lanes", [1, 8])
+def test_fixed_scenario_kernel_lowers_to_triton(lanes):
+    engine = get_engine(_cfg("pallas", "float32", horizon=0.01, lanes=lanes))
+    text = lower_for_gpu(engine, "alssa_rbftsm", batch=30, fixed_scenario=True).as_text()
+    assert "__gpu$xla.gpu.triton" in text
