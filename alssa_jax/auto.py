@@ -67,10 +67,11 @@ def _c_compiler() -> str | None:
 
 
 def _c_toolchain_works() -> bool:
-    """A C compiler that builds the native executor's OpenMP shared objects here."""
+    """A C compiler that builds the native executor's OpenMP shared objects here (False when
+    there is none: toolchain_works answers that too)."""
     from .native_rollout import toolchain_works
 
-    return _c_compiler() is not None and toolchain_works()
+    return toolchain_works()
 
 
 def resolve(cfg: Config) -> tuple[Config, Resolution]:

@@ -141,12 +141,10 @@ def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task
         scenario = Scenario(Lanes(tiles[1]), Lanes(tiles[2]),
                             **{f: _column(tiles[3], j, 1) for j, f in enumerate(SCALAR_FIELDS)})
     else:
-        lane = jax.lax.broadcasted_iota(jnp.int32, (rows, w), 1)
-
         def joint(v6):                    # joint j's value in lane j, 0 in the padding lanes
             tile = jnp.zeros((rows, w), in_ref.dtype)
             for j, v in enumerate(v6):
-                tile = jnp.where(lane == j, jnp.asarray(float(v), in_ref.dtype), tile)
+                tile = _place(tile, jnp.asarray(float(v), in_ref.dtype), j, 1)
             return Lanes(tile)
         scenario = _fixed_scenario(fixed, joint,
                                    lambda v: jnp.full((rows, 1), v, in_ref.dtype))
