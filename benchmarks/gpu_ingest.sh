@@ -3,7 +3,7 @@
 # Unpacks gpu_session.tgz, copies the JSON records into benchmarks/results/, each CLI run's tables,
 # result, config, history and figures into benchmarks/results/<run>/ (paper-gpu = the cold run,
 # paper-gpu-2 = the second run, robust-gpu), the log into benchmarks/results/gpu-session.log, and
-# prints the log.
+# prints the log. APPEND=1 (after a second call with STAGES=...) appends the log instead.
 set -eu
 cd "$(dirname "$0")/.."
 tmp=$(mktemp -d)
@@ -17,6 +17,9 @@ for pair in paper-gpu-1:paper-gpu paper-gpu-2:paper-gpu-2 paper-gpu-lanes8:paper
     [ -f "$tmp/runs/$src/$f" ] && cp "$tmp/runs/$src/$f" "benchmarks/results/$dst/"
   done
 done
-[ -f "$tmp/runs_gpu.log" ] && cp "$tmp/runs_gpu.log" benchmarks/results/gpu-session.log
+if [ -f "$tmp/runs_gpu.log" ]; then
+  if [ "${APPEND:-0}" = 1 ]; then cat "$tmp/runs_gpu.log" >> benchmarks/results/gpu-session.log
+  else cp "$tmp/runs_gpu.log" benchmarks/results/gpu-session.log; fi
+fi
 cat "$tmp/runs_gpu.log"
 ls benchmarks/results/*-gpu.json benchmarks/results/paper-gpu* benchmarks/results/robust-gpu 2>/dev/null

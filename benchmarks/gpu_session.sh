@@ -4,6 +4,8 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
+# STAGES="4 5 6" runs only those stages (1 2 3 3b 4 5 6 7; default all): a second call on the warm
+# machine takes what the first did not reach.
 set -u
 START=$(date +%s)
 SAVE=${OUT:-/tmp/out}; unset OUT
@@ -12,14 +14,17 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
+STAGES=${STAGES:-1 2 3 3b 4 5 6 7}
+want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee runs_gpu.log
-echo "host cores: $(nproc)  commit: ${GIT_COMMIT:-$(cat .git-commit 2>/dev/null || echo unknown)}" | tee -a runs_gpu.log
+echo "host cores: $(nproc)  commit: ${GIT_COMMIT:-$(cat .git-commit 2>/dev/null || echo unknown)}  stages: $STAGES" | tee -a runs_gpu.log
 mkdir -p runs
 export ALSSA_JAX_CACHE=$PWD/runs/cache
 # 1. issue 13: the paper's protocol through the CLI with NO overrides (sim.* = "auto": kernel, float32
 #    search, float64 evaluation), cold and then a second run of the same config (<= 20 s / <= 12 s)
+if want 1; then
 for run in 1 2; do
   t0=$(date +%s.%N)
   timeout $(left $(( run == 1 ? 150 : 200 ))) python3 -m alssa_jax.cli --config configs/paper.toml \
@@ -27,8 +32,10 @@ for run in 1 2; do
   echo "paper.toml run $run: process wall $(wall $t0) s" | tee -a runs_gpu.log
   save
 done
+fi
 # 2. issue 14: the robust protocol S = 64 x N = 30 x T = 500 x 10 s (9.6e9 arm-steps), goal <= 2 min;
 #    the [sim] of robust-cpu.toml (native C) replaced by "auto" (the kernel here)
+if want 2; then
 t0=$(date +%s.%N)
 timeout $(left 330) python3 -m alssa_jax.cli --config configs/robust-cpu.toml --out runs/robust-gpu --force --quiet \
   --set sim.backend=auto --set sim.executor=auto --set sim.precision=auto \
@@ -36,31 +43,40 @@ timeout $(left 330) python3 -m alssa_jax.cli --config configs/robust-cpu.toml --
   --set scenarios.heldout=false 2>&1 | tail -8 | tee -a runs_gpu.log
 echo "robust protocol: process wall $(wall $t0) s" | tee -a runs_gpu.log
 save
+fi
 # 3. issue 13: the one-kernel rollout's throughput per batch (goal >= 8e9 arm-steps/s at 65 536),
 #    a rollout a thread (kernel_lanes = 1) and a joint a thread (kernel_lanes = 8, item 3)
+if want 3; then
 timeout $(left 385) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,65536 \
   --precision float32 --backends pallas --kernel-lanes 1,8 --tag gpu-pallas 2>&1 | tail -9 | tee -a runs_gpu.log
 save
+fi
 # 3b. the paper's protocol with the multi-lane kernel (second run: the cache is warm for the rest)
+if want 3b; then
 t0=$(date +%s.%N)
 timeout $(left 420) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu-lanes8 --force --quiet \
   --set sim.kernel_lanes=8 2>&1 | tail -3 | tee -a runs_gpu.log
 echo "paper.toml kernel_lanes=8: process wall $(wall $t0) s" | tee -a runs_gpu.log
 save
+fi
 # 4. issue 13: the C peer on this host's cores (1 thread and every core) beside the one-kernel
 #    rollout, J checked against the numpy loop, batch 30 (the protocol's) and 960
+if want 4; then
 for b in 30 960; do
   timeout $(left $(( b == 30 ? 450 : 475 ))) python3 benchmarks/peers.py --horizon 1.0 --batch $b --methods c,jax \
     --backends chain --executors kernel --precisions float32 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 done
+fi
 # 5. issues 12/13: K = 1 vs K = 32 independent seeds in one batch (20 iterations: the ratio is the point)
+if want 5; then
 timeout $(left 505) python3 benchmarks/protocol.py --runs 1,32 --quiet --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
 save
+fi
 # 6. issue 12: every optimiser x 30 seeds as one batch against one seed (goal <= 2x on the GPU), the
 #    paper's tuning problem at 1 s and T = 20 (without evosax on the device: the native optimisers)
 #    (under 150 s left: four of them; the record is written at the end, so the timeout keeps a margin)
-if [ "$(rem)" -gt 75 ]; then
+if want 6 && [ "$(rem)" -gt 75 ]; then
   if python3 -c "import evosax.algorithms" 2>/dev/null; then
     opts=(); [ "$(rem)" -lt 150 ] && opts=(--set 'search.optimizers=["alssa","ssa","cma_es","de"]')
   else
@@ -72,11 +88,11 @@ if [ "$(rem)" -gt 75 ]; then
   save
 fi
 # 7. issue 13 item 6: the float32/float64 chain-scan step's HLO, kernels and their time
-if [ "$(rem)" -gt 40 ]; then
+if want 7 && [ "$(rem)" -gt 40 ]; then
   r=$(rem); timeout $(( r < 60 ? r : 60 )) python3 benchmarks/hlo_probe.py --max-seconds 35 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 fi
-if [ "$(rem)" -gt 40 ]; then   # the same step with XLA's fusion pass off: no fusion, so no duplication
+if want 7 && [ "$(rem)" -gt 40 ]; then   # the same step with XLA's fusion pass off: no fusion, so no duplication
   r=$(rem); XLA_FLAGS="${XLA_FLAGS:-} --xla_disable_hlo_passes=priority-fusion" timeout $(( r < 45 ? r : 45 )) \
     python3 benchmarks/hlo_probe.py --variants float32-concat,float64-concat --tag nofusion --max-seconds 25 2>&1 | tail -5 | tee -a runs_gpu.log
   save
