@@ -562,7 +562,9 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
              f"N = {cfg.search.population}, T = {cfg.search.iterations}, runs = {len(main.seeds)}) "
              f"on {result['platform']} ({cfg.sim.backend}, {cfg.sim.executor}, {cfg.sim.precision}): "
              f"wall {wall:.1f} s (compile {main.compile_seconds:.1f} s, search "
-             f"{main.run_seconds:.1f} s, float64 evaluation {evaluation_seconds:.1f} s)",
+             f"{main.run_seconds:.1f} s, "
+             + (f"refinement {main.refinement.seconds:.1f} s, " if main.refinement is not None else "")
+             + f"float64 evaluation {evaluation_seconds:.1f} s)",
              "best gains: " + ", ".join(f"{k} = {v:.4g}" for k, v in best.items()),
              f"best J = {result['best_objective']:.4e} rad at iteration {result['best_iteration']}", "",
              f"{'controller':<28}{'J (rad)':>12}{'ss mean|e|':>12}{'ss max|e|':>12}{'peak|tau|':>11}"]

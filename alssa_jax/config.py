@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from .registry import (ALSSA_DEFAULTS, CHECKPOINTS, CONTROLLER_GAINS, CONTROLLER_NAMES, DYNAMICS,
-                       EXECUTORS, INTEGRATORS, KERNEL_LANES, OPTIMIZER_NAMES, PRECISIONS)
+                       EXECUTORS, INTEGRATORS, KERNEL_LANES, OPTIMIZER_NAMES, PRECISIONS,
+                       REFINE_MODES)
 
 AUTO = "auto"                    # sim.backend / executor / precision: this host's fastest path (auto.py)
 
@@ -421,6 +422,8 @@ class SearchConfig:
     refine_penalty: float = 1.0          # with objective.max_torque: weight of the smooth hinge
                                          # on the relative peak-torque excess in the gradient
                                          # pass (0: the search's 1e20 step there too)
+    refine_mode: str = "forward"         # how the gradient is taken: "forward" (D tangents, no
+                                         # tape) or "reverse" (a backward pass); refine.py
     refine_checkpoint: str = "none"      # what reverse mode stores: "none", "step" (carry per
                                          # step), "nested" (sqrt(K) carries); refine.py
     log_space: bool = False           # search log(gains) in [log lower, log upper] (every optimiser)
@@ -453,7 +456,12 @@ class SearchConfig:
             if not 0.0 <= value < math.inf:
                 raise ConfigError(f"search.{key}: must be finite and >= 0"
                                   f"{' (0 = off)' if key == 'refine_surrogate_eps' else ''}, got {value!r}")
+        _one_of("search.refine_mode", self.refine_mode, REFINE_MODES)
         _one_of("search.refine_checkpoint", self.refine_checkpoint, CHECKPOINTS)
+        if self.refine_checkpoint != "none" and self.refine_mode != "reverse":
+            raise ConfigError(f"search.refine_checkpoint: {self.refine_checkpoint!r} applies to "
+                              f"search.refine_mode = \"reverse\" only (forward mode stores no "
+                              f"steps); set that, or leave refine_checkpoint = \"none\"")
         names = GAIN_NAMES[self.controller]
         for key, default in (("lower", 0.1), ("upper", 3.0)):
             given = getattr(self, key)

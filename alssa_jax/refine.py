@@ -5,9 +5,14 @@ From the swarm's best gains g0 the refinement optimises z in R^D with
     gains(z) = lower + (upper - lower) * sigmoid(z)        (always strictly inside the box)
 
 (with log_space, the same on log gains: gains(z) = exp(log lower + log(upper / lower) sigmoid(z)))
-by Adam, differentiated end to end through the `lax.scan` metrics rollout (reverse mode; always
-the scan, whatever the engine's executor: the kernel and native executors are not
-differentiable). The best J seen (the search's real objective, `search_objective`'s value) is
+by Adam, differentiated end to end through the `lax.scan` metrics rollout (always the scan,
+whatever the engine's executor: the kernel and native executors are not differentiable).
+
+mode "forward" (the default) pushes one tangent per gain through the rollout (`jax.jacfwd`: D
+tangents, vmapped beside one primal) and stores nothing per step; "reverse" runs one backward pass
+(`jax.grad`). Both give the same gradient; for D = 4-6 gains forward mode compiles several times
+faster on XLA:CPU (the transposed scan of the chain backend's scalar RNEA is what takes long:
+benchmarks/results/refine-modes-{chain,mjx}-cpu.json) and needs no checkpointing. The best J seen (the search's real objective, `search_objective`'s value) is
 kept, so the result is never worse than g0. Points where the rollout diverged score +inf and have
 no gradient (the divergence freeze; the gradient is zeroed there): a step that lands there is
 undone by keeping the best.
@@ -23,7 +28,8 @@ is kept or reported:
   search's 1e20 * (1 + excess) step, which has no useful gradient across the limit; which
   iterate is kept is still decided by the real J (an infeasible iterate scores >= 1e20).
 
-Memory: reverse mode through a plain scan keeps every step's residuals (measured in
+Memory: forward mode keeps no tape (constant in the horizon); reverse mode through a plain scan
+keeps every step's residuals (measured in
 benchmarks/results/refine-memory-cpu.json, `benchmarks/refine_memory.py`); checkpoint = "step"
 keeps only the carry of each step and "nested" round(sqrt(K)) carries (`closed_loop.scan_steps`).
 """
@@ -41,7 +47,7 @@ import optax
 
 from .closed_loop import rollout_metrics
 from .joints import sign_surrogate
-from .registry import CHECKPOINTS
+from .registry import CHECKPOINTS, REFINE_MODES
 from .objective import (fitness_fn, max_torque_of, scenario_metrics, search_bounds,
                         smooth_fitness_fn)
 from .rollout import Engine
@@ -61,6 +67,7 @@ class RefineResult(NamedTuple):
     penalty: float = 0.0          # smooth-hinge weight of the gradient pass (0: none / no limit)
     checkpoint: str = "none"
     log_space: bool = False
+    mode: str = "forward"         # "forward" or "reverse" differentiation
 
 
 def _checkpoint_mode(checkpoint) -> str:
@@ -70,6 +77,22 @@ def _checkpoint_mode(checkpoint) -> str:
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"refine: checkpoint: allowed {', '.join(CHECKPOINTS)}; got {checkpoint!r}")
     return checkpoint
+
+
+def _check_mode(mode: str, checkpoint: str) -> str:
+    """mode, checked against registry.REFINE_MODES and against checkpoint (reverse mode only)."""
+    if mode not in REFINE_MODES:
+        raise ValueError(f"refine: mode: allowed {', '.join(REFINE_MODES)}; got {mode!r}")
+    if checkpoint != "none" and mode != "reverse":
+        raise ValueError(f"refine: checkpoint {checkpoint!r} applies to mode 'reverse' only "
+                         f"(forward mode stores no steps)")
+    return mode
+
+
+def gradient_and_value(fn, mode: str):
+    """fn: x (D,) -> (loss, value) into x -> (d loss / dx (D,), value), by forward mode (D
+    tangents, `jax.jacfwd`) or reverse mode (`jax.grad`); extra arguments pass through."""
+    return (jax.jacfwd if mode == "forward" else jax.grad)(fn, has_aux=True)
 
 
 def _to_z(gains, lo, hi, log_space: bool = False):
@@ -124,13 +147,14 @@ def scalar_objective(engine: Engine, controller: str, *, checkpoint="none",
 
 def make_refiner(engine: Engine, controller: str, steps: int, learning_rate: float, *,
                  surrogate_eps: float = 0.0, penalty: float = 0.0, checkpoint="none",
-                 log_space: bool = False):
+                 log_space: bool = False, mode: str = "forward"):
     """A jitted `refine(g0 (D,), lower (D,), upper (D,)) -> (best gains, best J, J history)`."""
+    checkpoint = _checkpoint_mode(checkpoint)
+    mode = _check_mode(mode, checkpoint)
     objective = refine_objective(engine, controller, surrogate_eps=surrogate_eps,
                                  penalty=penalty, checkpoint=checkpoint)
     tx = optax.adam(learning_rate)
-    value_and_grad = jax.value_and_grad(
-        lambda z, lo, hi: objective(_from_z(z, lo, hi, log_space)), has_aux=True)
+    grad_and_j = gradient_and_value(lambda z, lo, hi: objective(_from_z(z, lo, hi, log_space)), mode)
 
     def refine(g0, lo, hi):
         z0 = _to_z(g0, lo, hi, log_space)
@@ -138,7 +162,7 @@ def make_refiner(engine: Engine, controller: str, steps: int, learning_rate: flo
 
         def body(carry, _):
             z, state, best_z, best_j = carry
-            (_, val), grad = value_and_grad(z, lo, hi)
+            grad, val = grad_and_j(z, lo, hi)
             grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
             better = val < best_j
             best_z = jnp.where(better, z, best_z)
@@ -162,13 +186,14 @@ def make_refiner(engine: Engine, controller: str, steps: int, learning_rate: flo
 def refine_gains(engine: Engine, controller: str, gains, *, steps: int,
                  learning_rate: float = 0.05, lower=None, upper=None, checkpoint=None,
                  surrogate_eps: float | None = None, penalty: float | None = None,
-                 log_space: bool | None = None) -> RefineResult:
+                 log_space: bool | None = None, mode: str | None = None) -> RefineResult:
     """Refine one (D,) gain vector by `steps` Adam steps inside the box (cfg.search's bounds
-    unless given); checkpoint, surrogate_eps, penalty and log_space default to cfg.search's
-    refine_checkpoint, refine_surrogate_eps, refine_penalty and log_space. See the module
-    docstring."""
+    unless given); checkpoint, surrogate_eps, penalty, log_space and mode default to cfg.search's
+    refine_checkpoint, refine_surrogate_eps, refine_penalty, log_space and refine_mode. See the
+    module docstring."""
     s = engine.cfg.search
     checkpoint = _checkpoint_mode(s.refine_checkpoint if checkpoint is None else checkpoint)
+    mode = _check_mode(s.refine_mode if mode is None else mode, checkpoint)
     surrogate_eps = float(s.refine_surrogate_eps if surrogate_eps is None else surrogate_eps)
     penalty = float(s.refine_penalty if penalty is None else penalty)
     log_space = bool(s.log_space if log_space is None else log_space)
@@ -190,41 +215,51 @@ def refine_gains(engine: Engine, controller: str, gains, *, steps: int,
         penalty = 0.0                                     # no limit: the hinge does not enter
     t0 = time.perf_counter()
     key = ("refine", controller, steps, float(learning_rate), surrogate_eps, penalty, checkpoint,
-           log_space)
+           log_space, mode)
     if key not in engine.cache:
         engine.cache[key] = make_refiner(engine, controller, steps, learning_rate,
                                          surrogate_eps=surrogate_eps, penalty=penalty,
-                                         checkpoint=checkpoint, log_space=log_space)
+                                         checkpoint=checkpoint, log_space=log_space, mode=mode)
     gains_after, j_after, hist = jax.block_until_ready(engine.cache[key](g0, lo, hi))
     seconds = time.perf_counter() - t0
     hist = np.asarray(hist)
     return RefineResult(np.asarray(g0), np.asarray(gains_after), float(hist[0]), float(j_after),
                         hist, seconds, steps, float(learning_rate), surrogate_eps, penalty,
-                        checkpoint, log_space)
+                        checkpoint, log_space, mode)
 
 
 def gradient(engine: Engine, controller: str, gains, *, surrogate_eps: float = 0.0,
-             penalty: float = 0.0) -> np.ndarray:
-    """The gradient pass's d(loss)/dgains at one (D,) gain vector (reverse mode through the
-    rollout): dJ/dgains with surrogate_eps = penalty = 0."""
+             penalty: float = 0.0, mode: str = "forward") -> np.ndarray:
+    """The gradient pass's d(loss)/dgains at one (D,) gain vector (forward or reverse mode
+    through the rollout): dJ/dgains with surrogate_eps = penalty = 0."""
     engine.activate()
     objective = refine_objective(engine, controller, surrogate_eps=surrogate_eps, penalty=penalty)
-    return np.asarray(jax.jit(jax.grad(lambda g: objective(g)[0]))(jnp.asarray(gains, engine.dtype)))
+    grad = gradient_and_value(lambda g: (objective(g)[0], None), _check_mode(mode, "none"))
+    return np.asarray(jax.jit(grad)(jnp.asarray(gains, engine.dtype))[0])
 
 
-def compiled_gradient(engine: Engine, controller: str, gains, *, checkpoint="none"):
-    """jax.grad(J) compiled for one (D,) gain vector (call it with such a vector)."""
+def compiled_gradient(engine: Engine, controller: str, gains, *, checkpoint="none",
+                      mode: str = "forward"):
+    """dJ/dgains compiled for one (D,) gain vector (call it with such a vector); returns
+    (gradient (D,), J)."""
     engine.activate()
+    checkpoint = _checkpoint_mode(checkpoint)
     j = scalar_objective(engine, controller, checkpoint=checkpoint)
-    return jax.jit(jax.grad(j)).lower(jnp.asarray(gains, engine.dtype)).compile()
+    def j_and_j(g):
+        value = j(g)
+        return value, value
+
+    grad = gradient_and_value(j_and_j, _check_mode(mode, checkpoint))
+    return jax.jit(grad).lower(jnp.asarray(gains, engine.dtype)).compile()
 
 
 def gradient_memory(engine: Engine, controller: str, gains, *, checkpoint="none",
-                    compiled=None) -> dict:
-    """XLA's memory figures (bytes) for the compiled gradient of J at one gain vector, with
-    `checkpoint` ("none", "step", "nested"; True = "step"); compiled: `compiled_gradient`'s."""
+                    mode: str = "forward", compiled=None) -> dict:
+    """XLA's memory figures (bytes) for the compiled gradient of J at one gain vector, by `mode`,
+    with `checkpoint` ("none", "step", "nested"; True = "step"; reverse mode only); compiled:
+    `compiled_gradient`'s."""
     if compiled is None:
-        compiled = compiled_gradient(engine, controller, gains, checkpoint=checkpoint)
+        compiled = compiled_gradient(engine, controller, gains, checkpoint=checkpoint, mode=mode)
     m = compiled.memory_analysis()
     fields = ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes")
     return {f: int(getattr(m, f)) for f in fields if m is not None and hasattr(m, f)}
@@ -236,7 +271,7 @@ def refine_record(result: RefineResult | None, gain_names) -> dict | None:
         return None
     return {"steps": result.steps, "learning_rate": result.learning_rate,
             "surrogate_eps": result.surrogate_eps, "penalty": result.penalty,
-            "checkpoint": result.checkpoint, "log_space": result.log_space,
+            "mode": result.mode, "checkpoint": result.checkpoint, "log_space": result.log_space,
             "objective_before": result.objective_before, "objective_after": result.objective_after,
             "relative_change": (result.objective_after / result.objective_before - 1.0
                                 if np.isfinite(result.objective_before) and result.objective_before else None),
@@ -250,7 +285,9 @@ def refine_markdown(result: RefineResult | None, gain_names) -> str:
     if result is None:
         return ""
     g = lambda v: ", ".join(f"{k} = {x:.4g}" for k, x in zip(gain_names, v))
-    how = [f"lr {result.learning_rate:g}"]
+    how = [f"lr {result.learning_rate:g}", f"{result.mode} mode"]
+    if result.checkpoint != "none":
+        how.append(f"checkpoint {result.checkpoint}")
     if result.surrogate_eps:
         how.append(f"tanh(x/{result.surrogate_eps:g}) surrogate")
     if result.penalty:
@@ -264,5 +301,5 @@ def refine_markdown(result: RefineResult | None, gain_names) -> str:
 
 
 __all__ = ["RefineResult", "compiled_gradient", "differentiable_metrics", "gradient",
-           "gradient_memory", "make_refiner", "refine_gains", "refine_markdown", "refine_record",
+           "gradient_and_value", "gradient_memory", "make_refiner", "refine_gains", "refine_markdown", "refine_record",
            "refine_objective", "scalar_objective"]

@@ -46,5 +46,10 @@ KERNEL_LANES = (1, 8)
 # (closed_loop.scan_steps).
 CHECKPOINTS = ("none", "step", "nested")
 
+# search.refine_mode: how the refinement differentiates the rollout (refine.py). "forward": one
+# tangent per gain (D of them, vmapped), no tape; "reverse": one backward pass over the stored
+# (or, with refine_checkpoint, recomputed) steps.
+REFINE_MODES = ("forward", "reverse")
+
 INTEGRATORS = ("euler", "rk4")
 PRECISIONS = ("float64", "float32")

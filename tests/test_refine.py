@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from alssa_jax.config import Config, ConfigError, SearchConfig, SimConfig, from_dict
-from alssa_jax.refine import refine_gains, refine_markdown, refine_record, scalar_objective
+from alssa_jax.refine import (gradient_and_value, refine_gains, refine_markdown, refine_record,
+                              scalar_objective)
 from alssa_jax.rollout import get_engine
 
 GAINS = {"alssa_rbftsm": [2.0, 0.4, 0.5, 0.5, 0.5, 0.5],
@@ -22,16 +23,24 @@ def _engine(controller, horizon=0.03):
     return engine
 
 
+def _value_and_grad(engine, controller, mode, **kw):
+    """gains (D,) -> (J, dJ/dgains) by `mode` (the refiner's gradient_and_value)."""
+    j = scalar_objective(engine, controller, **kw)
+    grad_and_j = gradient_and_value(lambda g: (lambda v: (v, v))(j(g)), mode)
+    return lambda g: grad_and_j(g)[::-1]
+
+
 @pytest.mark.parametrize("controller", sorted(GAINS))
 def test_gradient_matches_central_differences(controller):
-    """float64, 30 steps (no switching of sgn(s) inside +-h): reverse mode == central FD to 1e-4
-    (max-norm relative). One compiled vmap(value_and_grad) gives the gradient and the FD values."""
+    """float64, 30 steps (no switching of sgn(s) inside +-h): forward mode (the refiner's default)
+    == central FD to 1e-4 (max-norm relative). One compiled vmap gives the gradient and the FD
+    values. Reverse mode equals forward mode: test_checkpointed_scan_..."""
     engine = _engine(controller)
     g = np.asarray(GAINS[controller])
     h = 1e-5 * np.maximum(1.0, np.abs(g))
     steps = np.diag(h)
     points = np.concatenate([g[None], g + steps, g - steps])          # (2D + 1, D)
-    vg = jax.jit(jax.vmap(jax.value_and_grad(scalar_objective(engine, controller))))
+    vg = jax.jit(jax.vmap(_value_and_grad(engine, controller, "forward")))
     values, grads = map(np.asarray, vg(points))
     d = g.size
     fd = (values[1:d + 1] - values[d + 1:]) / (2 * h)
@@ -100,8 +109,8 @@ def test_surrogate_keeps_every_forward_value_and_refines_no_worse():
     (eq. 21's eps_n sgn(s) now has a tangent); refinement with it never returns a worse J."""
     engine = _engine("alssa_rbftsm")
     g = np.asarray(GAINS["alssa_rbftsm"])
-    raw = jax.jit(jax.value_and_grad(scalar_objective(engine, "alssa_rbftsm")))
-    smooth = jax.jit(jax.value_and_grad(scalar_objective(engine, "alssa_rbftsm", surrogate_eps=0.05)))
+    raw = jax.jit(_value_and_grad(engine, "alssa_rbftsm", "forward"))
+    smooth = jax.jit(_value_and_grad(engine, "alssa_rbftsm", "forward", surrogate_eps=0.05))
     (j_raw, g_raw), (j_s, g_s) = raw(g), smooth(g)
     assert float(j_raw) == float(j_s)
     assert np.all(np.isfinite(g_s)) and not np.allclose(g_raw, g_s)
@@ -112,22 +121,33 @@ def test_surrogate_keeps_every_forward_value_and_refines_no_worse():
 
 
 def test_checkpointed_scan_same_values_and_gradient_less_memory():
-    """checkpoint "step" / "nested": the same gradient as the plain scan (float64, 1e-12), and
-    XLA's temporaries of the compiled gradient fall: none > step > nested (100 steps)."""
+    """Reverse mode, plain and with checkpoint "step" / "nested", gives forward mode's gradient
+    (float64, 1e-10; checkpointed == plain to 1e-12), and XLA's temporaries of the compiled
+    gradient fall: reverse none > step > nested, forward (no tape) below reverse none (100 steps)."""
     from alssa_jax.refine import compiled_gradient, gradient_memory
     engine = _engine("gftsm", horizon=0.1)
     g = np.asarray(GAINS["gftsm"])
-    grads, temp = {}, {}
-    for c in ("none", "step", "nested"):
-        compiled = compiled_gradient(engine, "gftsm", g, checkpoint=c)
-        grads[c] = np.asarray(compiled(g))
-        temp[c] = gradient_memory(engine, "gftsm", g, compiled=compiled)["temp_size_in_bytes"]
-    assert np.all(np.isfinite(grads["none"])) and np.any(grads["none"] != 0)
+    grads, temp, values = {}, {}, set()
+    for mode, c in (("forward", "none"), ("reverse", "none"), ("reverse", "step"), ("reverse", "nested")):
+        compiled = compiled_gradient(engine, "gftsm", g, checkpoint=c, mode=mode)
+        grad, j = compiled(g)
+        grads[mode, c], values = np.asarray(grad), values | {float(j)}
+        temp[mode, c] = gradient_memory(engine, "gftsm", g, compiled=compiled)["temp_size_in_bytes"]
+    assert len(values) == 1                                  # J itself is mode-independent
+    ref = grads["reverse", "none"]
+    assert np.all(np.isfinite(ref)) and np.any(ref != 0)
     for c in ("step", "nested"):
-        np.testing.assert_allclose(grads[c], grads["none"], rtol=1e-12)
-    assert temp["none"] > 2 * temp["step"] and temp["step"] > temp["nested"] > 0, temp
+        np.testing.assert_allclose(grads["reverse", c], ref, rtol=1e-12)
+    np.testing.assert_allclose(grads["forward", "none"], ref, rtol=1e-10)
+    assert temp["reverse", "none"] > 2 * temp["reverse", "step"] > 0, temp
+    assert temp["reverse", "step"] > temp["reverse", "nested"] > 0, temp
+    assert temp["forward", "none"] < temp["reverse", "none"], temp
     with pytest.raises(ValueError, match="checkpoint: allowed none, step, nested"):
         scalar_objective(engine, "gftsm", checkpoint="sqrt")
+    with pytest.raises(ValueError, match="checkpoint 'step' applies to mode 'reverse' only"):
+        compiled_gradient(engine, "gftsm", g, checkpoint="step", mode="forward")
+    with pytest.raises(ValueError, match="mode: allowed forward, reverse; got 'backward'"):
+        refine_gains(engine, "gftsm", g, steps=1, mode="backward")
 
 
 def test_smooth_hinge_and_smooth_fitness():
@@ -175,7 +195,10 @@ def test_refine_torque_limited_stays_feasible():
     ("refine_surrogate_eps", -0.1, r"search.refine_surrogate_eps: must be finite and >= 0 \(0 = off\)"),
     ("refine_surrogate_eps", float("inf"), "search.refine_surrogate_eps: expected a finite number"),
     ("refine_penalty", -1.0, "search.refine_penalty: must be finite and >= 0"),
-    ("refine_checkpoint", "sqrt", "search.refine_checkpoint: allowed 'none', 'step', 'nested'")])
+    ("refine_checkpoint", "sqrt", "search.refine_checkpoint: allowed 'none', 'step', 'nested'"),
+    ("refine_mode", "backward", "search.refine_mode: allowed 'forward', 'reverse'"),
+    ("refine_checkpoint", "step", r"search.refine_checkpoint: 'step' applies to search.refine_mode = "
+                                  r"\"reverse\" only")])
 def test_refine_issue12_config_checked(key, value, match):
     with pytest.raises(ConfigError, match=match):
         from_dict({"search": {key: value}})
@@ -186,5 +209,6 @@ def test_checkpoint_names_agree():
     from alssa_jax.closed_loop import scan_steps
     from alssa_jax.registry import CHECKPOINTS
     for name in CHECKPOINTS:
-        assert from_dict({"search": {"refine_checkpoint": name}}).search.refine_checkpoint == name
+        cfg = from_dict({"search": {"refine_checkpoint": name, "refine_mode": "reverse"}})
+        assert cfg.search.refine_checkpoint == name
         assert float(scan_steps(lambda c, k: c + 1.0, jnp.asarray(0.0), 5, checkpoint=name)) == 5.0
