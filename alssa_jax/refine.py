@@ -12,8 +12,10 @@ mode "forward" (the default) pushes one tangent per gain through the rollout (`j
 tangents, vmapped beside one primal) and stores nothing per step; "reverse" runs one backward pass
 (`jax.grad`). Both give the same gradient; for D = 4-6 gains forward mode compiles several times
 faster on XLA:CPU (the transposed scan of the chain backend's scalar RNEA is what takes long:
-benchmarks/results/refine-modes-{chain,mjx}-cpu.json) and needs no checkpointing. The best J seen (the search's real objective, `search_objective`'s value) is
-kept, so the result is never worse than g0. Points where the rollout diverged score +inf and have
+benchmarks/results/refine-modes-{chain,mjx}-cpu.json) and needs no checkpointing.
+
+The best J seen (the search's real objective, `search_objective`'s value) is kept, so the result
+is never worse than g0. Points where the rollout diverged score +inf and have
 no gradient (the divergence freeze; the gradient is zeroed there): a step that lands there is
 undone by keeping the best.
 
