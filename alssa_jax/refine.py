@@ -240,18 +240,26 @@ def gradient(engine: Engine, controller: str, gains, *, surrogate_eps: float = 0
     return np.asarray(jax.jit(grad)(jnp.asarray(gains, engine.dtype))[0])
 
 
-def compiled_gradient(engine: Engine, controller: str, gains, *, checkpoint="none",
-                      mode: str = "forward"):
-    """dJ/dgains compiled for one (D,) gain vector (call it with such a vector); returns
-    (gradient (D,), J)."""
-    engine.activate()
+def objective_gradient(engine: Engine, controller: str, *, mode: str = "forward",
+                       checkpoint="none", surrogate_eps: float = 0.0):
+    """gains (D,) -> (dJ/dgains (D,), J) by `mode` (traceable; with surrogate_eps > 0 the
+    gradient is the surrogate's, J is J)."""
     checkpoint = _checkpoint_mode(checkpoint)
-    j = scalar_objective(engine, controller, checkpoint=checkpoint)
-    def j_and_j(g):
-        value = j(g)
+    j = scalar_objective(engine, controller, checkpoint=checkpoint, surrogate_eps=surrogate_eps)
+
+    def j_and_j(gains):
+        value = j(gains)
         return value, value
 
-    grad = gradient_and_value(j_and_j, _check_mode(mode, checkpoint))
+    return gradient_and_value(j_and_j, _check_mode(mode, checkpoint))
+
+
+def compiled_gradient(engine: Engine, controller: str, gains, *, checkpoint="none",
+                      mode: str = "forward"):
+    """`objective_gradient` compiled for one (D,) gain vector (call it with such a vector);
+    returns (dJ/dgains (D,), J)."""
+    engine.activate()
+    grad = objective_gradient(engine, controller, mode=mode, checkpoint=checkpoint)
     return jax.jit(grad).lower(jnp.asarray(gains, engine.dtype)).compile()
 
 
@@ -303,5 +311,6 @@ def refine_markdown(result: RefineResult | None, gain_names) -> str:
 
 
 __all__ = ["RefineResult", "compiled_gradient", "differentiable_metrics", "gradient",
-           "gradient_and_value", "gradient_memory", "make_refiner", "refine_gains", "refine_markdown", "refine_record",
-           "refine_objective", "scalar_objective"]
+           "gradient_and_value", "gradient_memory", "make_refiner", "objective_gradient",
+           "refine_gains", "refine_markdown", "refine_record", "refine_objective",
+           "scalar_objective"]

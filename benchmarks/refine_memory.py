@@ -48,14 +48,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     base = config_or_exit(ap, args.config, args.set) if args.config else from_overrides({}, args.set)
     modes = [m for m in args.modes.split(",") if m]
-    for m in modes:
-        if m not in REFINE_MODES:
-            ap.error(f"--modes: allowed {', '.join(REFINE_MODES)}; got {m!r}")
-    for c in args.checkpoints.split(","):
-        if c and c not in CHECKPOINTS:
-            ap.error(f"--checkpoints: allowed {', '.join(CHECKPOINTS)}; got {c!r}")
-    variants = [(m, c) for m in modes
-                for c in ([c for c in args.checkpoints.split(",") if c] if m == "reverse" else ["none"])]
+    checkpoints = [c for c in args.checkpoints.split(",") if c]
+    for flag, given, allowed in (("--modes", modes, REFINE_MODES), ("--checkpoints", checkpoints, CHECKPOINTS)):
+        for v in given:
+            if v not in allowed:
+                ap.error(f"{flag}: allowed {', '.join(allowed)}; got {v!r}")
+    variants = [(m, c) for m in modes for c in (checkpoints if m == "reverse" else ["none"])]
     rows = []
     for k in (int(s) for s in args.steps.split(",") if s):
         cfg = base.replace(sim=dataclasses.replace(base.sim, horizon=k * base.sim.dt))

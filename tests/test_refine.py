@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from alssa_jax.config import Config, ConfigError, SearchConfig, SimConfig, from_dict
-from alssa_jax.refine import (gradient_and_value, refine_gains, refine_markdown, refine_record,
+from alssa_jax.refine import (objective_gradient, refine_gains, refine_markdown, refine_record,
                               scalar_objective)
 from alssa_jax.rollout import get_engine
 
@@ -23,13 +23,6 @@ def _engine(controller, horizon=0.03):
     return engine
 
 
-def _value_and_grad(engine, controller, mode, **kw):
-    """gains (D,) -> (J, dJ/dgains) by `mode` (the refiner's gradient_and_value)."""
-    j = scalar_objective(engine, controller, **kw)
-    grad_and_j = gradient_and_value(lambda g: (lambda v: (v, v))(j(g)), mode)
-    return lambda g: grad_and_j(g)[::-1]
-
-
 @pytest.mark.parametrize("controller", sorted(GAINS))
 def test_gradient_matches_central_differences(controller):
     """float64, 30 steps (no switching of sgn(s) inside +-h): forward mode (the refiner's default)
@@ -40,8 +33,8 @@ def test_gradient_matches_central_differences(controller):
     h = 1e-5 * np.maximum(1.0, np.abs(g))
     steps = np.diag(h)
     points = np.concatenate([g[None], g + steps, g - steps])          # (2D + 1, D)
-    vg = jax.jit(jax.vmap(_value_and_grad(engine, controller, "forward")))
-    values, grads = map(np.asarray, vg(points))
+    gv = jax.jit(jax.vmap(objective_gradient(engine, controller, mode="forward")))
+    grads, values = map(np.asarray, gv(points))
     d = g.size
     fd = (values[1:d + 1] - values[d + 1:]) / (2 * h)
     grad = grads[0]
@@ -109,9 +102,9 @@ def test_surrogate_keeps_every_forward_value_and_refines_no_worse():
     (eq. 21's eps_n sgn(s) now has a tangent); refinement with it never returns a worse J."""
     engine = _engine("alssa_rbftsm")
     g = np.asarray(GAINS["alssa_rbftsm"])
-    raw = jax.jit(_value_and_grad(engine, "alssa_rbftsm", "forward"))
-    smooth = jax.jit(_value_and_grad(engine, "alssa_rbftsm", "forward", surrogate_eps=0.05))
-    (j_raw, g_raw), (j_s, g_s) = raw(g), smooth(g)
+    raw = jax.jit(objective_gradient(engine, "alssa_rbftsm", mode="forward"))
+    smooth = jax.jit(objective_gradient(engine, "alssa_rbftsm", mode="forward", surrogate_eps=0.05))
+    (g_raw, j_raw), (g_s, j_s) = raw(g), smooth(g)
     assert float(j_raw) == float(j_s)
     assert np.all(np.isfinite(g_s)) and not np.allclose(g_raw, g_s)
     r = refine_gains(engine, "alssa_rbftsm", g, steps=3, learning_rate=0.1, surrogate_eps=0.05)
