@@ -150,37 +150,39 @@ def scalar_objective(engine: Engine, controller: str, *, checkpoint="none",
 def make_refiner(engine: Engine, controller: str, steps: int, learning_rate: float, *,
                  surrogate_eps: float = 0.0, penalty: float = 0.0, checkpoint="none",
                  log_space: bool = False, mode: str = "forward"):
-    """A jitted `refine(g0 (D,), lower (D,), upper (D,)) -> (best gains, best J, J history)`."""
+    """A jitted `refine(g0 (D,), lower (D,), upper (D,)) -> (best gains, best J, J history)`.
+
+    One differentiated rollout a step, and the compiled program holds only that one: step i
+    evaluates (d loss/d gains, J) at x_i (x_0 = g0 itself, which may lie on a face; then
+    x_i = gains(z_i)), maps the gradient to z by the box transform's diagonal Jacobian and
+    takes an Adam step; the last of the steps + 1 evaluations only scores x_steps (its gradient
+    and step are not used)."""
     checkpoint = _checkpoint_mode(checkpoint)
     mode = _check_mode(mode, checkpoint)
     objective = refine_objective(engine, controller, surrogate_eps=surrogate_eps,
                                  penalty=penalty, checkpoint=checkpoint)
     tx = optax.adam(learning_rate)
-    grad_and_j = gradient_and_value(lambda z, lo, hi: objective(_from_z(z, lo, hi, log_space)), mode)
+    grad_and_j = gradient_and_value(objective, mode)            # in gains: (d loss/dx, J)
 
     def refine(g0, lo, hi):
-        z0 = _to_z(g0, lo, hi, log_space)
-        j0 = objective(g0)[1]                            # g0 itself (it may lie on a face)
+        to_x = functools.partial(_from_z, lo=lo, hi=hi, log_space=log_space)
 
         def body(carry, _):
-            z, state, best_z, best_j = carry
-            grad, val = grad_and_j(z, lo, hi)
-            grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
-            better = val < best_j
-            best_z = jnp.where(better, z, best_z)
+            x, z, state, best_x, best_j = carry
+            grad_x, val = grad_and_j(x)
+            better = val < best_j                                # strict: ties keep g0
+            best_x = jnp.where(better, x, best_x)
             best_j = jnp.where(better, val, best_j)
+            _, dx_dz = jax.jvp(to_x, (z,), (jnp.ones_like(z),))  # diagonal Jacobian
+            grad = jnp.where(jnp.isfinite(grad_x), grad_x * dx_dz, 0.0)
             updates, state = tx.update(grad, state, z)
-            return (optax.apply_updates(z, updates), state, best_z, best_j), val
+            z = optax.apply_updates(z, updates)
+            return (to_x(z), z, state, best_x, best_j), val
 
-        carry = (z0, tx.init(z0), z0, jnp.asarray(jnp.inf, g0.dtype))
-        (z, _, best_z, best_j), vals = jax.lax.scan(body, carry, None, length=steps)
-        last = objective(_from_z(z, lo, hi, log_space))[1]
-        better = last < best_j
-        best_z = jnp.where(better, z, best_z)
-        best_j = jnp.where(better, last, best_j)
-        keep0 = ~(best_j < j0)                            # never worse than the swarm's best
-        gains = jnp.where(keep0, g0, _from_z(best_z, lo, hi, log_space))
-        return gains, jnp.where(keep0, j0, best_j), jnp.concatenate([j0[None], vals[1:], last[None]])
+        z0 = _to_z(g0, lo, hi, log_space)
+        carry = (g0, z0, tx.init(z0), g0, jnp.asarray(jnp.inf, g0.dtype))
+        (_, _, _, best_x, best_j), history = jax.lax.scan(body, carry, None, length=steps + 1)
+        return best_x, best_j, history
 
     return jax.jit(refine)
 

@@ -47,7 +47,8 @@ def test_smoke_run_writes_every_file(tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
     # --force replaces a DIR that alssa-tune wrote (its result.json is signed), and only that
     assert result["written_by"] == "alssa-tune"
-    assert main(["--config", str(SMOKE), "--out", str(out), "--quiet", "--force"]) == 0
+    # (the same runs = 2: the search compiled above is reused)
+    assert main(["--config", str(SMOKE), "--out", str(out), "--quiet", "--force", "--set", "search.runs=2"]) == 0
     assert {p.name for p in out.iterdir()} == EXPECTED and len(list(tmp_path.iterdir())) == 1
 
 

@@ -1,5 +1,7 @@
 """Gradient refinement: the rollout's gradient against finite differences, and the Adam refiner."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,19 +25,34 @@ def _engine(controller, horizon=0.03):
     return engine
 
 
-@pytest.mark.parametrize("controller", sorted(GAINS))
-def test_gradient_matches_central_differences(controller):
-    """float64, 30 steps (no switching of sgn(s) inside +-h): forward mode (the refiner's default)
-    == central FD to 1e-4 (max-norm relative). One compiled vmap gives the gradient and the FD
-    values. Reverse mode equals forward mode: test_checkpointed_scan_..."""
+# The tests that read `_forward_at_fd_points` run on one xdist worker, so each controller's
+# program compiles once (`--dist loadgroup`, pyproject.toml).
+SHARED = pytest.mark.xdist_group("refine-forward-fd")
+
+
+@functools.lru_cache(maxsize=None)
+def _forward_at_fd_points(controller, surrogate_eps=0.0):
+    """Forward-mode (dJ/dg, J) at g and g +- h e_i (2D + 1 points, one compiled vmap), float64,
+    30 steps: (points (2D+1, D), h (D,), grads (2D+1, D), values (2D+1,))."""
     engine = _engine(controller)
     g = np.asarray(GAINS[controller])
     h = 1e-5 * np.maximum(1.0, np.abs(g))
     steps = np.diag(h)
     points = np.concatenate([g[None], g + steps, g - steps])          # (2D + 1, D)
-    gv = jax.jit(jax.vmap(objective_gradient(engine, controller, mode="forward")))
+    gv = jax.jit(jax.vmap(objective_gradient(engine, controller, mode="forward",
+                                             surrogate_eps=surrogate_eps)))
     grads, values = map(np.asarray, gv(points))
-    d = g.size
+    return points, h, grads, values
+
+
+@SHARED
+@pytest.mark.parametrize("controller", sorted(GAINS))
+def test_gradient_matches_central_differences(controller):
+    """float64, 30 steps (no switching of sgn(s) inside +-h): forward mode (the refiner's default)
+    == central FD to 1e-4 (max-norm relative). One compiled vmap gives the gradient and the FD
+    values. Reverse mode equals forward mode: test_reverse_mode_equals_forward_..."""
+    _, h, grads, values = _forward_at_fd_points(controller)
+    d = h.size
     fd = (values[1:d + 1] - values[d + 1:]) / (2 * h)
     grad = grads[0]
     assert np.all(fd != 0) and np.all(np.isfinite(values))
@@ -97,44 +114,85 @@ def test_switching_sign_surrogate_primal_and_tangent():
             pass
 
 
-def test_surrogate_keeps_every_forward_value_and_refines_no_worse():
-    """The rollout's J with the surrogate is bitwise the raw J; its gradient is finite and differs
-    (eq. 21's eps_n sgn(s) now has a tangent); refinement with it never returns a worse J."""
-    engine = _engine("alssa_rbftsm")
-    g = np.asarray(GAINS["alssa_rbftsm"])
-    raw = jax.jit(objective_gradient(engine, "alssa_rbftsm", mode="forward"))
-    smooth = jax.jit(objective_gradient(engine, "alssa_rbftsm", mode="forward", surrogate_eps=0.05))
-    (g_raw, j_raw), (g_s, j_s) = raw(g), smooth(g)
-    assert float(j_raw) == float(j_s)
-    assert np.all(np.isfinite(g_s)) and not np.allclose(g_raw, g_s)
-    r = refine_gains(engine, "alssa_rbftsm", g, steps=3, learning_rate=0.1, surrogate_eps=0.05)
-    assert r.surrogate_eps == 0.05 and r.objective_before == float(j_raw)
-    assert r.objective_after <= r.objective_before and r.objective_after == np.min(r.history)
-    assert refine_record(r, GAINS)["surrogate_eps"] == 0.05
+@SHARED
+def test_surrogate_keeps_every_forward_value():
+    """The rollout's J with the surrogate is bitwise the raw J at every point; its gradient is
+    finite and differs (eq. 21's eps_n sgn(s) now has a tangent). Refinement with it never
+    returns a worse J: test_refine_torque_limited_stays_feasible."""
+    _, _, g_raw, j_raw = _forward_at_fd_points("alssa_rbftsm")
+    _, _, g_s, j_s = _forward_at_fd_points("alssa_rbftsm", surrogate_eps=0.05)
+    assert np.array_equal(j_raw, j_s)
+    assert np.all(np.isfinite(g_s)) and not np.allclose(g_raw[0], g_s[0])
 
 
-def test_checkpointed_scan_same_values_and_gradient_less_memory():
-    """Reverse mode, plain and with checkpoint "step" / "nested", gives forward mode's gradient
-    (float64, 1e-10; checkpointed == plain to 1e-12), and XLA's temporaries of the compiled
-    gradient fall: reverse none > step > nested, forward (no tape) below reverse none (100 steps)."""
-    from alssa_jax.refine import compiled_gradient, gradient_memory
-    engine = _engine("gftsm", horizon=0.1)
-    g = np.asarray(GAINS["gftsm"])
-    grads, temp, values = {}, {}, set()
-    for mode, c in (("forward", "none"), ("reverse", "none"), ("reverse", "step"), ("reverse", "nested")):
-        compiled = compiled_gradient(engine, "gftsm", g, checkpoint=c, mode=mode)
-        grad, j = compiled(g)
-        grads[mode, c], values = np.asarray(grad), values | {float(j)}
-        temp[mode, c] = gradient_memory(engine, "gftsm", g, compiled=compiled)["temp_size_in_bytes"]
-    assert len(values) == 1                                  # J itself is mode-independent
-    ref = grads["reverse", "none"]
-    assert np.all(np.isfinite(ref)) and np.any(ref != 0)
+def _pendulums(p, checkpoint, num_steps=100):
+    """64 damped pendulums over num_steps explicit-Euler steps through `scan_steps`: a cheap
+    scan (milliseconds to compile) with the rollout's structure. p (2,) -> scalar."""
+    from alssa_jax.closed_loop import scan_steps
+
+    def step(c, k):
+        q, v = c
+        a = -jnp.sin(q) * (1 + 0.1 * jnp.tanh(v)) - 0.05 * v + 0.01 * jnp.cos(0.3 * k)
+        return q + 1e-2 * v, v + 1e-2 * a
+
+    q, v = scan_steps(step, (p[0] * jnp.linspace(0.1, 1.0, 64), p[1] * jnp.ones(64)),
+                      num_steps, checkpoint=checkpoint)
+    return jnp.sum(q ** 2 + 0.5 * v ** 2)
+
+
+def test_scan_checkpoints_same_values_and_gradient_less_memory():
+    """`scan_steps` with checkpoint "step" / "nested" gives the plain scan's value and reverse-
+    mode gradient (float64, 1e-12), and XLA's temporaries of the compiled gradient fall:
+    none > 2 x step > nested; forward mode (no tape) needs less than reverse with none."""
+    jax.config.update("jax_enable_x64", True)
+    p = jnp.asarray([0.7, -0.2])
+    out, temp = {}, {}
+    for c in ("none", "step", "nested"):
+        compiled = jax.jit(jax.value_and_grad(lambda p: _pendulums(p, c))).lower(p).compile()
+        out[c], temp[c] = compiled(p), compiled.memory_analysis().temp_size_in_bytes
+    fwd = jax.jit(jax.jacfwd(lambda p: _pendulums(p, "none"))).lower(p).compile()
     for c in ("step", "nested"):
-        np.testing.assert_allclose(grads["reverse", c], ref, rtol=1e-12)
-    np.testing.assert_allclose(grads["forward", "none"], ref, rtol=1e-10)
-    assert temp["reverse", "none"] > 2 * temp["reverse", "step"] > 0, temp
-    assert temp["reverse", "step"] > temp["reverse", "nested"] > 0, temp
-    assert temp["forward", "none"] < temp["reverse", "none"], temp
+        np.testing.assert_allclose(float(out[c][0]), float(out["none"][0]), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(out[c][1]), np.asarray(out["none"][1]), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(fwd(p)), np.asarray(out["none"][1]), rtol=1e-12)
+    assert temp["none"] > 2 * temp["step"] > 0 and temp["step"] > temp["nested"] > 0, temp
+    assert fwd.memory_analysis().temp_size_in_bytes < temp["none"]
+
+
+def _primitives(jaxpr, found):
+    """Every primitive's name in jaxpr and its sub-jaxprs (scan bodies, checkpoints, ...)."""
+    for eqn in jaxpr.eqns:
+        found.append(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                if hasattr(sub, "eqns"):
+                    _primitives(sub, found)
+                elif hasattr(getattr(sub, "jaxpr", None), "eqns"):
+                    _primitives(sub.jaxpr, found)
+    return found
+
+
+@SHARED
+def test_reverse_mode_equals_forward_and_the_rollout_is_checkpointed():
+    """Through the real rollout (gftsm, float64, 30 steps) reverse mode's gradient equals forward
+    mode's (1e-10) and J is the same; refine's checkpoint reaches the rollout's scan: "step"
+    checkpoints its body, "nested" scans blocks of checkpointed steps (what they save and that
+    they keep the gradient: test_scan_checkpoints_...)."""
+    from alssa_jax.refine import compiled_gradient
+    engine = _engine("gftsm")
+    g = np.asarray(GAINS["gftsm"])
+    _, _, grads, values = _forward_at_fd_points("gftsm")
+    grad, j = compiled_gradient(engine, "gftsm", g, checkpoint="none", mode="reverse")(g)
+    assert np.all(np.isfinite(grad)) and np.any(np.asarray(grad) != 0)
+    np.testing.assert_allclose(np.asarray(grad), grads[0], rtol=1e-10)
+    np.testing.assert_allclose(float(j), values[0], rtol=1e-12)
+    remat = jax.make_jaxpr(jax.checkpoint(jnp.sin))(1.0).jaxpr.eqns[0].primitive.name
+    counts = {}
+    for c in ("none", "step", "nested"):
+        found = _primitives(jax.make_jaxpr(scalar_objective(engine, "gftsm", checkpoint=c))(g).jaxpr, [])
+        counts[c] = (found.count(remat), found.count("scan"))
+    assert counts["none"][0] == 0 and counts["step"][0] >= 1, counts
+    assert counts["nested"][0] > counts["step"][0] and counts["nested"][1] > counts["step"][1], counts
     with pytest.raises(ValueError, match="checkpoint: allowed none, step, nested"):
         scalar_objective(engine, "gftsm", checkpoint="sqrt")
     with pytest.raises(ValueError, match="checkpoint 'step' applies to mode 'reverse' only"):
@@ -179,6 +237,8 @@ def test_refine_torque_limited_stays_feasible():
     assert peak < 60.0                                       # g0 feasible
     r = refine_gains(engine, "alssa_rbftsm", g0, steps=4, learning_rate=0.2, surrogate_eps=0.05)
     assert r.penalty == 1.0 and r.log_space and r.objective_after <= r.objective_before < 1e20
+    assert r.surrogate_eps == 0.05 and r.objective_after == np.min(r.history)
+    assert refine_record(r, GAINS)["surrogate_eps"] == 0.05
     m = engine.evaluate("alssa_rbftsm", r.gains_after[None])
     assert float(np.max(np.asarray(m.peak_torque))) <= 60.0
     assert float(np.asarray(m.objective)[0]) == pytest.approx(r.objective_after, rel=1e-9)
