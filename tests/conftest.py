@@ -1,3 +1,13 @@
+import os
+
+# The suite compiles a few hundred small XLA:CPU programs and runs most for milliseconds, so on a
+# fresh machine it is compile-bound: LLVM at -O0 without its expensive passes halves XLA's backend
+# compile (a refinement gradient 13.3 -> 6.9 s) for the same HLO. The shipped flags are tested too:
+# test_rollout.py::test_shipped_xla_optimisation_gives_the_same_metrics. Set ALSSA_JAX_TEST_FULL_OPT=1
+# to run the whole suite at the shipped level.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if not os.environ.get("ALSSA_JAX_TEST_FULL_OPT") and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 import alssa_jax  # noqa: E402,F401  (sets the XLA:CPU flags before JAX starts)
 import pytest  # noqa: E402

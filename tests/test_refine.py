@@ -107,7 +107,9 @@ def test_switching_sign_surrogate_primal_and_tangent():
     assert np.all(np.asarray(raw_grad) == 0.0)
     tanh_grad = jax.vmap(jax.grad(lambda v: jnp.tanh(v / eps)))(x) * jnp.arange(1.0, 7.0)
     assert np.all(np.isfinite(grad)) and grad[2] == 3.0 / eps
-    np.testing.assert_allclose(np.asarray(grad), np.asarray(tanh_grad), rtol=1e-12, atol=0)
+    # 1e-10: at x / eps = 5, 1 - tanh^2 cancels 4 digits, and XLA's tanh differs by an ulp
+    # between LLVM optimisation levels (conftest.TEST_XLA_FLAGS)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(tanh_grad), rtol=1e-10, atol=0)
     assert [float(v) for v in per_joint.items] == [-1.0, 0.0, 1.0]
     with pytest.raises(ValueError, match="eps must be >= 0"):
         with sign_surrogate(-1.0):

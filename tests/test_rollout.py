@@ -220,3 +220,43 @@ def test_a_registered_backend_and_executor_are_used(monkeypatch):
     np.testing.assert_array_equal(got.objective, ref.objective)
     with pytest.raises(ValueError, match="sim.backend: allowed .*'mjx', 'chain'"):
         get_engine(Config(sim=SimConfig(horizon=0.02, backend="featherstone")))
+
+
+_SHIPPED_PROBE = """
+import json, sys
+import alssa_jax, numpy as np
+from alssa_jax.config import Config, SimConfig
+from alssa_jax.rollout import get_engine
+engine = get_engine(Config(sim=SimConfig(horizon=0.5, backend="chain", executor="scan", precision="float64")))
+m = engine.evaluate("alssa_rbftsm", np.asarray(json.loads(sys.argv[1])))
+print(json.dumps({"objective": np.asarray(m.objective).tolist(), "diverged": np.asarray(m.diverged).tolist(),
+                  "peak_torque": np.asarray(m.peak_torque).tolist()}))
+"""
+
+
+def test_shipped_xla_optimisation_gives_the_same_metrics():
+    """The suite compiles at LLVM -O0 (conftest.TEST_XLA_FLAGS); the same rollout compiled with
+    the shipped flags (a subprocess without them) gives the same metrics to 1e-12, +inf and the
+    divergence flag included (fast-math honours NaN/Inf at either level)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from conftest import TEST_XLA_FLAGS
+
+    gains = [PAPER_INITIAL, [-40.0, 0.4, 0.5, 0.5, 0.5, 0.5], [2.0, 0.4, 0.5, 0.5, 0.5, 5000.0]]
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").strip(),
+           "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    assert "xla_backend_optimization_level" not in env["XLA_FLAGS"]
+    out = subprocess.run([sys.executable, "-c", _SHIPPED_PROBE, json.dumps(gains)], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    shipped = json.loads(out.stdout.splitlines()[-1])
+    engine = get_engine(Config(sim=SimConfig(horizon=0.5, backend="chain", executor="scan",
+                                             precision="float64")))
+    here = engine.evaluate("alssa_rbftsm", np.asarray(gains))
+    assert shipped["diverged"] == [False, True, True] == np.asarray(here.diverged).tolist()
+    assert np.isfinite(shipped["objective"][0]) and np.all(np.isinf(shipped["objective"][1:]))
+    np.testing.assert_allclose(np.asarray(here.objective), shipped["objective"], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(here.peak_torque)[0], shipped["peak_torque"][0], rtol=1e-12)
