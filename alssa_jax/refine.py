@@ -157,12 +157,9 @@ def make_refiner(engine: Engine, controller: str, steps: int, learning_rate: flo
     x_i = gains(z_i)), maps the gradient to z by the box transform's diagonal Jacobian and
     takes an Adam step; the last of the steps + 1 evaluations only scores x_steps (its gradient
     and step are not used)."""
-    checkpoint = _checkpoint_mode(checkpoint)
-    mode = _check_mode(mode, checkpoint)
-    objective = refine_objective(engine, controller, surrogate_eps=surrogate_eps,
-                                 penalty=penalty, checkpoint=checkpoint)
+    grad_and_j = objective_gradient(engine, controller, mode=mode, checkpoint=checkpoint,
+                                    surrogate_eps=surrogate_eps, penalty=penalty)  # in gains
     tx = optax.adam(learning_rate)
-    grad_and_j = gradient_and_value(objective, mode)            # in gains: (d loss/dx, J)
 
     def refine(g0, lo, hi):
         to_x = functools.partial(_from_z, lo=lo, hi=hi, log_space=log_space)
@@ -237,23 +234,20 @@ def gradient(engine: Engine, controller: str, gains, *, surrogate_eps: float = 0
     """The gradient pass's d(loss)/dgains at one (D,) gain vector (forward or reverse mode
     through the rollout): dJ/dgains with surrogate_eps = penalty = 0."""
     engine.activate()
-    objective = refine_objective(engine, controller, surrogate_eps=surrogate_eps, penalty=penalty)
-    grad = gradient_and_value(lambda g: (objective(g)[0], None), _check_mode(mode, "none"))
+    grad = objective_gradient(engine, controller, mode=mode, surrogate_eps=surrogate_eps,
+                              penalty=penalty)
     return np.asarray(jax.jit(grad)(jnp.asarray(gains, engine.dtype))[0])
 
 
 def objective_gradient(engine: Engine, controller: str, *, mode: str = "forward",
-                       checkpoint="none", surrogate_eps: float = 0.0):
-    """gains (D,) -> (dJ/dgains (D,), J) by `mode` (traceable; with surrogate_eps > 0 the
-    gradient is the surrogate's, J is J)."""
+                       checkpoint="none", surrogate_eps: float = 0.0, penalty: float = 0.0):
+    """gains (D,) -> (d loss/dgains (D,), J) by `mode` (traceable): `refine_objective`'s loss,
+    which is J itself unless a torque limit and penalty > 0 put the smooth hinge in it (with
+    surrogate_eps > 0 the gradient is the surrogate's; J is J)."""
     checkpoint = _checkpoint_mode(checkpoint)
-    j = scalar_objective(engine, controller, checkpoint=checkpoint, surrogate_eps=surrogate_eps)
-
-    def j_and_j(gains):
-        value = j(gains)
-        return value, value
-
-    return gradient_and_value(j_and_j, _check_mode(mode, checkpoint))
+    mode = _check_mode(mode, checkpoint)
+    return gradient_and_value(refine_objective(engine, controller, surrogate_eps=surrogate_eps,
+                                               penalty=penalty, checkpoint=checkpoint), mode)
 
 
 def compiled_gradient(engine: Engine, controller: str, gains, *, checkpoint="none",

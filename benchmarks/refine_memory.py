@@ -66,6 +66,7 @@ def main(argv=None) -> int:
         engine = get_engine(cfg)
         engine.activate()
         g = jnp.asarray(list(default_gains(args.controller, engine.cfg).values()), engine.dtype)
+        lo, hi = search_bounds(engine, args.controller, None, None)
         for mode, checkpoint in variants:
             t0 = time.perf_counter()
             compiled = compiled_gradient(engine, args.controller, g, checkpoint=checkpoint, mode=mode)
@@ -79,7 +80,6 @@ def main(argv=None) -> int:
                 grad = jax.block_until_ready(compiled(g))[0]
                 row.update(run_s=time.perf_counter() - t0, gradient=np.asarray(grad).tolist())
             if args.refiner:
-                lo, hi = search_bounds(engine, args.controller, None, None)
                 t0 = time.perf_counter()
                 make_refiner(engine, args.controller, args.refiner, 0.05, checkpoint=checkpoint,
                              mode=mode).lower(g, lo, hi).compile()

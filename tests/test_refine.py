@@ -33,7 +33,7 @@ SHARED = pytest.mark.xdist_group("refine-forward-fd")
 @functools.lru_cache(maxsize=None)
 def _forward_at_fd_points(controller, surrogate_eps=0.0):
     """Forward-mode (dJ/dg, J) at g and g +- h e_i (2D + 1 points, one compiled vmap), float64,
-    30 steps: (points (2D+1, D), h (D,), grads (2D+1, D), values (2D+1,))."""
+    30 steps: (h (D,), grads (2D+1, D), values (2D+1,)); row 0 is g."""
     engine = _engine(controller)
     g = np.asarray(GAINS[controller])
     h = 1e-5 * np.maximum(1.0, np.abs(g))
@@ -42,7 +42,7 @@ def _forward_at_fd_points(controller, surrogate_eps=0.0):
     gv = jax.jit(jax.vmap(objective_gradient(engine, controller, mode="forward",
                                              surrogate_eps=surrogate_eps)))
     grads, values = map(np.asarray, gv(points))
-    return points, h, grads, values
+    return h, grads, values
 
 
 @SHARED
@@ -51,7 +51,7 @@ def test_gradient_matches_central_differences(controller):
     """float64, 30 steps (no switching of sgn(s) inside +-h): forward mode (the refiner's default)
     == central FD to 1e-4 (max-norm relative). One compiled vmap gives the gradient and the FD
     values. Reverse mode equals forward mode: test_reverse_mode_equals_forward_..."""
-    _, h, grads, values = _forward_at_fd_points(controller)
+    h, grads, values = _forward_at_fd_points(controller)
     d = h.size
     fd = (values[1:d + 1] - values[d + 1:]) / (2 * h)
     grad = grads[0]
@@ -121,8 +121,8 @@ def test_surrogate_keeps_every_forward_value():
     """The rollout's J with the surrogate is bitwise the raw J at every point; its gradient is
     finite and differs (eq. 21's eps_n sgn(s) now has a tangent). Refinement with it never
     returns a worse J: test_refine_torque_limited_stays_feasible."""
-    _, _, g_raw, j_raw = _forward_at_fd_points("alssa_rbftsm")
-    _, _, g_s, j_s = _forward_at_fd_points("alssa_rbftsm", surrogate_eps=0.05)
+    _, g_raw, j_raw = _forward_at_fd_points("alssa_rbftsm")
+    _, g_s, j_s = _forward_at_fd_points("alssa_rbftsm", surrogate_eps=0.05)
     assert np.array_equal(j_raw, j_s)
     assert np.all(np.isfinite(g_s)) and not np.allclose(g_raw[0], g_s[0])
 
@@ -183,7 +183,7 @@ def test_reverse_mode_equals_forward_and_the_rollout_is_checkpointed():
     from alssa_jax.refine import compiled_gradient
     engine = _engine("gftsm")
     g = np.asarray(GAINS["gftsm"])
-    _, _, grads, values = _forward_at_fd_points("gftsm")
+    _, grads, values = _forward_at_fd_points("gftsm")
     grad, j = compiled_gradient(engine, "gftsm", g, checkpoint="none", mode="reverse")(g)
     assert np.all(np.isfinite(grad)) and np.any(np.asarray(grad) != 0)
     np.testing.assert_allclose(np.asarray(grad), grads[0], rtol=1e-10)
