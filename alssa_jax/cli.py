@@ -492,11 +492,12 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
 
     comparison = []
     for name, r in results.items():
-        its = to_1pct[name]
+        its, finals = to_1pct[name], np.asarray(r.best_objective, float)
+        # a run with no finite J makes the mean +inf and its spread undefined: +inf (null), no NaN
+        spread = float(np.std(finals)) if np.isfinite(finals).all() else float("inf")
         comparison.append({"optimizer": name, "runs": len(r.seeds),
-                           "final_mean": float(np.mean(r.best_objective)),
-                           "final_std": float(np.std(r.best_objective)),
-                           "best": float(np.min(r.best_objective)),
+                           "final_mean": float(np.mean(finals)), "final_std": spread,
+                           "best": float(np.min(finals)),
                            "iters_mean": float(np.mean(its)), "iters_std": float(np.std(its))})
 
     check()

@@ -528,12 +528,14 @@ def test_stop_ends_minimize_early_also_under_vmap(name):
     stop = _StopAfter(4)                       # iterations 0..4 run, then stop
     st, h = opt.make_minimize(rastrigin1, opt.get_strategy(name), stop=stop)(key, lo, hi, p)
     assert int(st.iteration) == 5
-    np.testing.assert_array_equal(np.asarray(h.best_fitness[:5]), np.asarray(full.best_fitness[:5]))
     assert np.all(np.isnan(np.asarray(h.best_fitness[5:]))) and np.all(np.asarray(h.num_failed[5:]) == -1)
-    # never set: bitwise the run without a stop flag
+    # never set: the same program gives, bitwise, what the stopped run ran
     st2, h2 = opt.make_minimize(rastrigin1, opt.get_strategy(name), stop=_StopAfter(10**9))(key, lo, hi, p)
+    np.testing.assert_array_equal(np.asarray(h.best_fitness[:5]), np.asarray(h2.best_fitness[:5]))
+    # and the run without a stop flag to rounding: the flag's callback and cond make another
+    # program, which XLA may round an ulp apart (CMA-ES in float64 with XLA:CPU's loop emitters)
     for a, b in zip(jax.tree.leaves((full_state, full)), jax.tree.leaves((st2, h2))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=0)
     # under vmap one flag stops every run at the same iteration
     stop = _StopAfter(2)
     run = opt.make_minimize(rastrigin1, opt.get_strategy(name), stop=stop)

@@ -26,6 +26,7 @@ def test_mjx_rollout_matches_mujoco_c_loop(short_cfg, controller):
     |dtau| <= 2.4e-14 N m, |ds| <= 1.3e-15. Asserted: 1e-14 rad, 1e-14 rad/s, 1e-12 N m, 1e-13.
     """
     ref, ref_metrics = reference_rollout(short_cfg, controller)
+    short_cfg = short_cfg.replace(sim=dataclasses.replace(short_cfg.sim, backend="mjx"))
     traj = aj.simulate(short_cfg, controller)
     assert traj.q.shape == (500, 6)
     np.testing.assert_allclose(traj.q, ref.q[:, 0], rtol=0, atol=1e-14)
@@ -235,8 +236,8 @@ print(json.dumps({"objective": np.asarray(m.objective).tolist(), "diverged": np.
 
 
 def test_shipped_xla_optimisation_gives_the_same_metrics():
-    """The suite compiles at LLVM -O0 (conftest.TEST_XLA_FLAGS); the same rollout compiled with
-    the shipped flags (a subprocess without them) gives the same metrics to 1e-12, +inf and the
+    """The suite compiles at LLVM -O0 with XLA:CPU's loop emitters (conftest.TEST_XLA_FLAGS); the
+    same rollout compiled with the shipped flags (a subprocess without them) gives the same metrics to 1e-12, +inf and the
     divergence flag included (fast-math honours NaN/Inf at either level)."""
     import json
     import os
@@ -249,6 +250,7 @@ def test_shipped_xla_optimisation_gives_the_same_metrics():
     env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").strip(),
            "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     assert "xla_backend_optimization_level" not in env["XLA_FLAGS"]
+    assert "use_fusion_emitters" not in env["XLA_FLAGS"]
     out = subprocess.run([sys.executable, "-c", _SHIPPED_PROBE, json.dumps(gains)], env=env,
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
