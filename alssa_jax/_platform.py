@@ -4,8 +4,15 @@ MJX's vmapped kinematics on XLA:CPU is dominated by small gathers and scalar mat
 default (strict IEEE) CPU pipeline does not vectorise. Fast-math with NaN/Inf/division/function
 semantics *honoured* lets XLA vectorise them while keeping NaN and Inf meaningful (divergent
 rollouts must still read as non-finite). Measured here: a vmapped batch of 30 IRB120 rollouts goes
-from ~1.1 ms to ~9 µs per arm-step (>100x). The flags only touch the CPU backend; GPU runs ignore
-them. Set ALSSA_JAX_NO_XLA_FLAGS=1 to leave XLA_FLAGS untouched.
+from ~1.1 ms to ~9 µs per arm-step (>100x).
+
+On the jaxlib versions it was measured with, XLA:CPU's loop emitters replace its MLIR fusion
+emitters: the scan rollout compiles 18-30 % faster and runs 8-15 % faster (batch 30, 1 s;
+benchmarks/results/rollouts-emitters-*-cpu.json). Other versions do not get the flag: XLA aborts
+the process on a flag it does not know.
+
+The flags only touch the CPU backend; GPU runs ignore them. Set ALSSA_JAX_NO_XLA_FLAGS=1 to leave
+XLA_FLAGS untouched.
 """
 
 from __future__ import annotations
@@ -22,13 +29,40 @@ CPU_FAST_MATH_FLAGS = (
     "--xla_cpu_fast_math_honor_division=true",
 )
 
+LOOP_EMITTERS_FLAG = "--xla_cpu_use_fusion_emitters=false"
+LOOP_EMITTERS_JAXLIB = ((0, 10), (0, 11))   # measured on these jaxlib (major, minor): [from, to)
+
+
+def _jaxlib_minor() -> tuple[int, int] | None:
+    """The installed jaxlib's (major, minor), read from its metadata without importing it."""
+    from importlib import metadata
+
+    try:
+        major, minor = metadata.version("jaxlib").split(".")[:2]
+        return int(major), int(minor)
+    except (metadata.PackageNotFoundError, ValueError):
+        return None
+
+
+def cpu_flags(current: str) -> list[str]:
+    """The flags set_xla_flags appends to XLA_FLAGS = current (empty if the user set fast-math)."""
+    if "xla_cpu_enable_fast_math" in current:
+        return []
+    flags = list(CPU_FAST_MATH_FLAGS)
+    lo, hi = LOOP_EMITTERS_JAXLIB
+    version = _jaxlib_minor()
+    if "xla_cpu_use_fusion_emitters" not in current and version is not None and lo <= version < hi:
+        flags.append(LOOP_EMITTERS_FLAG)
+    return flags
+
 
 def set_xla_flags() -> bool:
-    """Append the CPU fast-math flags to XLA_FLAGS unless the user set them. Returns True if set."""
+    """Append cpu_flags() to XLA_FLAGS unless the user set fast-math. Returns True if set."""
     if os.environ.get("ALSSA_JAX_NO_XLA_FLAGS"):
         return False
     current = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_enable_fast_math" in current:
+    flags = cpu_flags(current)
+    if not flags:
         return False
     if "jax" in sys.modules and getattr(sys.modules["jax"], "_src", None) is not None:
         try:
@@ -44,5 +78,5 @@ def set_xla_flags() -> bool:
                 return False
         except Exception:  # pragma: no cover - private API moved
             pass
-    os.environ["XLA_FLAGS"] = " ".join([current, *CPU_FAST_MATH_FLAGS]).strip()
+    os.environ["XLA_FLAGS"] = " ".join([current, *flags]).strip()
     return True

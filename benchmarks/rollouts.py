@@ -2,7 +2,7 @@
 
     python benchmarks/rollouts.py [--horizon 1.0] [--batches 1,30,256,2048,16384,65536]
         [--precision float32,float64] [--unroll 1] [--controller alssa_rbftsm]
-        [--backends mjx,chain] [--kernel-lanes 1,8]
+        [--backends mjx,chain] [--executors auto,scan,native] [--kernel-lanes 1,8]
 
 One arm-step = one arm advanced by one 1 ms physics step with the controller in the loop.
 Backend "pallas" is the one-kernel executor; --kernel-lanes times each of its variants
@@ -56,6 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--unroll", default="1")
     ap.add_argument("--controller", default="alssa_rbftsm")
     ap.add_argument("--backends", default="mjx,chain")
+    ap.add_argument("--executors", default="auto",
+                    help="sim.executor values for backends mjx and chain, e.g. scan,native")
     ap.add_argument("--kernel-lanes", default="1",
                     help="sim.kernel_lanes values to time with backend pallas, e.g. 1,8")
     ap.add_argument("--max-seconds", type=float, default=120.0,
@@ -69,17 +71,18 @@ def main(argv=None) -> int:
         return write_record("rollouts" + (f"-{args.tag}" if args.tag else ""), record)
 
     lane_values = [int(x) for x in args.kernel_lanes.split(",")]
-    combos = [(be, lanes, p, u) for be in args.backends.split(",")
+    combos = [(be, ex, lanes, p, u) for be in args.backends.split(",")
+              for ex in (["auto"] if be == "pallas" else args.executors.split(","))
               for lanes in (lane_values if be == "pallas" else [1])
               for p in args.precision.split(",") for u in (int(x) for x in args.unroll.split(","))]
-    for backend, lanes, prec, unroll in combos:
+    for backend, executor, lanes, prec, unroll in combos:
         for batch in (int(b) for b in args.batches.split(",")):
             cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
-                                       backend=backend, kernel_lanes=lanes))
+                                       backend=backend, executor=executor, kernel_lanes=lanes))
             try:
                 row = measure(cfg, args.controller, batch)
             except Exception as exc:  # out of memory, typically; larger batches are skipped
-                row = {"batch": batch, "backend": backend, "kernel_lanes": lanes, "precision": prec,
+                row = {"batch": batch, "backend": backend, "executor": executor, "kernel_lanes": lanes, "precision": prec,
                        "unroll": unroll, "error": type(exc).__name__, "message": str(exc)[:300]}
             rows.append(row)
             print(row, flush=True)
@@ -87,7 +90,7 @@ def main(argv=None) -> int:
             if "error" in row or row["run_s"] > args.max_seconds:
                 break
     path = save()
-    print(table(rows, ["backend", "kernel_lanes", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
+    print(table(rows, ["backend", "executor", "kernel_lanes", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
     print(f"wrote {shown(path)}")
     return 0
 

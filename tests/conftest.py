@@ -1,33 +1,14 @@
 import os
-import subprocess
-import sys
 
 # The suite compiles a few hundred small XLA:CPU programs and runs most for milliseconds, so on a
-# fresh machine it is compile-bound. For the same HLO, the tests compile with LLVM at -O0 without
-# its expensive passes (a refinement gradient 13.3 -> 6.9 s) and, where this jaxlib's XLA has the
-# flag, with XLA:CPU's older loop emitters instead of its MLIR fusion emitters (a reverse-mode
-# gradient 47 -> 35 s at -O0; a batch-16 MJX rollout runs 3x faster). The shipped flags are tested
-# too: test_rollout.py::test_shipped_xla_optimisation_gives_the_same_metrics. Set
+# fresh machine it is compile-bound: LLVM at -O0 without its expensive passes halves XLA's backend
+# compile (a refinement gradient 13.3 -> 6.9 s) for the same HLO. (XLA:CPU's loop emitters, which
+# cut the rest by half again and make -O0 code 3x faster, are among the shipped flags:
+# alssa_jax/_platform.py.) The shipped flags are tested too:
+# test_rollout.py::test_shipped_xla_optimisation_gives_the_same_metrics. Set
 # ALSSA_JAX_TEST_FULL_OPT=1 to run the whole suite at the shipped level.
-_LLVM_O0 = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-_LOOP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
-
-
-def _xla_accepts(flag: str) -> bool:
-    """Whether this jaxlib's XLA knows `flag` (an unknown flag in XLA_FLAGS aborts the process)."""
-    env = {**os.environ, "XLA_FLAGS": flag, "ALSSA_JAX_NO_XLA_FLAGS": "1", "JAX_PLATFORMS": "cpu"}
-    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env,
-                           capture_output=True, timeout=300)
-    return probe.returncode == 0
-
-
-# chosen once (pytest-xdist's workers and the CLI subprocesses inherit it)
-TEST_XLA_FLAGS = os.environ.get("ALSSA_JAX_TEST_XLA_FLAGS")
-if TEST_XLA_FLAGS is None:
-    TEST_XLA_FLAGS = "" if os.environ.get("ALSSA_JAX_TEST_FULL_OPT") else \
-        " ".join([_LLVM_O0] + ([_LOOP_EMITTERS] if _xla_accepts(_LOOP_EMITTERS) else []))
-    os.environ["ALSSA_JAX_TEST_XLA_FLAGS"] = TEST_XLA_FLAGS
-if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if not os.environ.get("ALSSA_JAX_TEST_FULL_OPT") and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
 
 import alssa_jax  # noqa: E402,F401  (sets the XLA:CPU flags before JAX starts)

@@ -236,8 +236,8 @@ print(json.dumps({"objective": np.asarray(m.objective).tolist(), "diverged": np.
 
 
 def test_shipped_xla_optimisation_gives_the_same_metrics():
-    """The suite compiles at LLVM -O0 with XLA:CPU's loop emitters (conftest.TEST_XLA_FLAGS); the
-    same rollout compiled with the shipped flags (a subprocess without them) gives the same metrics to 1e-12, +inf and the
+    """The suite compiles at LLVM -O0 (conftest.TEST_XLA_FLAGS); the same rollout compiled with
+    the shipped flags (a subprocess without them) gives the same metrics to 1e-12, +inf and the
     divergence flag included (fast-math honours NaN/Inf at either level)."""
     import json
     import os
@@ -250,7 +250,6 @@ def test_shipped_xla_optimisation_gives_the_same_metrics():
     env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").strip(),
            "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
     assert "xla_backend_optimization_level" not in env["XLA_FLAGS"]
-    assert "use_fusion_emitters" not in env["XLA_FLAGS"]
     out = subprocess.run([sys.executable, "-c", _SHIPPED_PROBE, json.dumps(gains)], env=env,
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -262,3 +261,23 @@ def test_shipped_xla_optimisation_gives_the_same_metrics():
     assert np.isfinite(shipped["objective"][0]) and np.all(np.isinf(shipped["objective"][1:]))
     np.testing.assert_allclose(np.asarray(here.objective), shipped["objective"], rtol=1e-12)
     np.testing.assert_allclose(np.asarray(here.peak_torque)[0], shipped["peak_torque"][0], rtol=1e-12)
+
+
+def test_loop_emitters_only_on_the_jaxlib_they_were_measured_with(monkeypatch):
+    """XLA aborts on a flag it does not know: the loop-emitter flag goes only to the jaxlib
+    versions in LOOP_EMITTERS_JAXLIB, never over the user's own setting, and nothing is added
+    when the user set fast-math."""
+    import jaxlib
+
+    from alssa_jax import _platform
+
+    assert _platform._jaxlib_minor() == tuple(int(v) for v in jaxlib.__version__.split(".")[:2])
+    lo, hi = _platform.LOOP_EMITTERS_JAXLIB
+    for version, wanted in [(lo, True), ((lo[0], lo[1] - 1), False), (hi, False), (None, False)]:
+        monkeypatch.setattr(_platform, "_jaxlib_minor", lambda: version)
+        flags = _platform.cpu_flags("")
+        assert (_platform.LOOP_EMITTERS_FLAG in flags) == wanted, version
+        assert set(_platform.CPU_FAST_MATH_FLAGS) <= set(flags)
+    monkeypatch.setattr(_platform, "_jaxlib_minor", lambda: lo)
+    assert _platform.LOOP_EMITTERS_FLAG not in _platform.cpu_flags("--xla_cpu_use_fusion_emitters=true")
+    assert _platform.cpu_flags("--xla_cpu_enable_fast_math=false") == []
