@@ -34,14 +34,21 @@ LOOP_EMITTERS_JAXLIB = ((0, 10), (0, 11))   # measured on these jaxlib (major, m
 
 
 def _jaxlib_minor() -> tuple[int, int] | None:
-    """The installed jaxlib's (major, minor), read from its metadata without importing it."""
-    from importlib import metadata
+    """The installed jaxlib's (major, minor), read from jaxlib/version.py without importing jaxlib
+    (nor importlib.metadata, 25 ms); None if it cannot be read."""
+    import importlib.util
+    import re
 
     try:
-        major, minor = metadata.version("jaxlib").split(".")[:2]
-        return int(major), int(minor)
-    except (metadata.PackageNotFoundError, ValueError):
-        return None
+        spec = importlib.util.find_spec("jaxlib")
+        for folder in (spec.submodule_search_locations or []) if spec else []:
+            text = open(os.path.join(folder, "version.py"), encoding="utf-8").read()
+            found = re.search(r'^_version\s*=\s*"(\d+)\.(\d+)\.', text, re.MULTILINE)
+            if found:
+                return int(found.group(1)), int(found.group(2))
+    except (ImportError, OSError, ValueError):
+        pass
+    return None
 
 
 def cpu_flags(current: str) -> list[str]:
