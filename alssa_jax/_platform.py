@@ -40,10 +40,10 @@ def _jaxlib_minor() -> tuple[int, int] | None:
     import re
 
     try:
-        spec = importlib.util.find_spec("jaxlib")
-        for folder in (spec.submodule_search_locations or []) if spec else []:
-            text = open(os.path.join(folder, "version.py"), encoding="utf-8").read()
-            found = re.search(r'^_version\s*=\s*"(\d+)\.(\d+)\.', text, re.MULTILINE)
+        folders = getattr(importlib.util.find_spec("jaxlib"), "submodule_search_locations", None)
+        for folder in folders or []:
+            with open(os.path.join(folder, "version.py"), encoding="utf-8") as f:
+                found = re.search(r'^_version\s*=\s*"(\d+)\.(\d+)\.', f.read(), re.MULTILINE)
             if found:
                 return int(found.group(1)), int(found.group(2))
     except (ImportError, OSError, ValueError):

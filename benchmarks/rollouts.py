@@ -20,7 +20,7 @@ import alssa_jax  # noqa: E402  (XLA flags before JAX starts)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from alssa_jax.config import Config, SimConfig  # noqa: E402
+from alssa_jax.config import Config, ConfigError, SimConfig  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
 from _common import compile_metrics, environment, shown, table, write_record  # noqa: E402
@@ -70,20 +70,33 @@ def main(argv=None) -> int:
         record = {"env": environment(), "controller": args.controller, "rows": rows}
         return write_record("rollouts" + (f"-{args.tag}" if args.tag else ""), record)
 
-    lane_values = [int(x) for x in args.kernel_lanes.split(",")]
+    def ints(flag, text):
+        try:
+            return [int(x) for x in text.split(",")]
+        except ValueError:
+            ap.error(f"{flag}: comma-separated whole numbers, got {text!r}")
+
+    lane_values, unrolls = ints("--kernel-lanes", args.kernel_lanes), ints("--unroll", args.unroll)
+    batches = ints("--batches", args.batches)
     combos = [(be, ex, lanes, p, u) for be in args.backends.split(",")
               for ex in (["auto"] if be == "pallas" else args.executors.split(","))
               for lanes in (lane_values if be == "pallas" else [1])
-              for p in args.precision.split(",") for u in (int(x) for x in args.unroll.split(","))]
-    for backend, executor, lanes, prec, unroll in combos:
-        for batch in (int(b) for b in args.batches.split(",")):
-            cfg = Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
-                                       backend=backend, executor=executor, kernel_lanes=lanes))
+              for p in args.precision.split(",") for u in unrolls]
+    try:   # every bad value is named before any work (the config checks each)
+        configs = [Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
+                                        backend=backend, executor=executor, kernel_lanes=lanes))
+                   for backend, executor, lanes, prec, unroll in combos]
+    except ConfigError as exc:
+        ap.exit(2, f"{ap.prog}: {exc}\n")
+    for cfg in configs:
+        sim = cfg.sim
+        for batch in batches:
             try:
                 row = measure(cfg, args.controller, batch)
             except Exception as exc:  # out of memory, typically; larger batches are skipped
-                row = {"batch": batch, "backend": backend, "executor": executor, "kernel_lanes": lanes, "precision": prec,
-                       "unroll": unroll, "error": type(exc).__name__, "message": str(exc)[:300]}
+                row = {"batch": batch, "backend": sim.backend, "executor": sim.executor,
+                       "kernel_lanes": sim.kernel_lanes, "precision": sim.precision, "unroll": sim.unroll,
+                       "error": type(exc).__name__, "message": str(exc)[:300]}
             rows.append(row)
             print(row, flush=True)
             save()
