@@ -4,17 +4,17 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1 2 3 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1 1n 2 3 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
 SAVE=${OUT:-/tmp/out}; unset OUT
-save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu-1 runs/paper-gpu-2 runs/paper-gpu-lanes8 runs/robust-gpu runs_gpu.log 2>/dev/null; }
+save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu-1 runs/paper-gpu-2 runs/paper-gpu-native runs/paper-gpu-lanes8 runs/robust-gpu runs_gpu.log 2>/dev/null; }
 BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1 2 3 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1 1n 2 3 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -32,6 +32,16 @@ for run in 1 2; do
   echo "paper.toml run $run: process wall $(wall $t0) s" | tee -a runs_gpu.log
   save
 done
+fi
+# 1n. issue 13: the same protocol with the search in compiled C on this host's cores (sim.executor =
+#     native): at batch 30 every rollout fits one round of the CPU's vector lanes (4 groups of 8), so
+#     it may beat the latency-bound kernel; this decides what "auto" should pick on a GPU host
+if want 1n; then
+t0=$(date +%s.%N)
+timeout $(left 230) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu-native --force --quiet \
+  --set sim.executor=native 2>&1 | tail -3 | tee -a runs_gpu.log
+echo "paper.toml executor=native: process wall $(wall $t0) s" | tee -a runs_gpu.log
+save
 fi
 # 2. issue 14: the robust protocol S = 64 x N = 30 x T = 500 x 10 s (9.6e9 arm-steps), goal <= 2 min;
 #    the [sim] of robust-cpu.toml (native C) replaced by "auto" (the kernel here)
@@ -60,11 +70,12 @@ echo "paper.toml kernel_lanes=8: process wall $(wall $t0) s" | tee -a runs_gpu.l
 save
 fi
 # 4. issue 13: the C peer on this host's cores (1 thread and every core) beside the one-kernel
-#    rollout, J checked against the numpy loop, batch 30 (the protocol's) and 960
+#    rollout and the native C rollout on the same cores, J checked against the numpy loop, batch 30
+#    (the protocol's) and 960
 if want 4; then
 for b in 30 960; do
   timeout $(left $(( b == 30 ? 450 : 475 ))) python3 benchmarks/peers.py --horizon 1.0 --batch $b --methods c,jax \
-    --backends chain --executors kernel --precisions float32 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
+    --backends chain --executors kernel,native --precisions float32,float64 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 done
 fi
