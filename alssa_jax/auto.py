@@ -2,15 +2,19 @@
 
     GPU (jax.default_backend() == "gpu"): backend chain, executor kernel (the one-kernel
         rollout), float32 for the search;
-    CPU with a C compiler: chain + native (compiled C from the jaxpr) in float64 (measured on a
-        2-core CPU: native float64 is as fast as float32, and ~6x the chain scan in float32);
+    CPU with a C compiler: chain + native (compiled C from the jaxpr) in float32 (a vector call
+        runs twice the rollouts of float64: on a 2-core AVX-512 CPU, batch 30 over 10 s, 1.9e7
+        against 9.9e6 arm-steps/s; the paper's search 7.3 s against 14.8 s);
     CPU without one: chain + scan in float32.
 
 An explicit value always wins and constrains the rest (e.g. backend = "mjx" keeps the scan
 executor; the kernel and native executors need the chain backend). Gradient refinement
 (search.refine_steps > 0) needs a differentiable executor, so auto then picks the scan.
 
-The final evaluation (the three trajectories, tables and figures) always runs in float64:
+Every executor of the chain backend searches in float32 (within ~1e-6 of float64's J; the search's
+random draws are in its precision, so a float32 and a float64 search of one seed are different
+searches) and the final evaluation (the three trajectories, tables and figures) always runs in
+float64:
 `evaluation_config` is the resolved config with precision float64 and the native executor
 (compiled C on the host CPU) when the search ran native C, or ran the one-kernel rollout on a GPU
 host with a C compiler; otherwise the scan executor.
@@ -103,10 +107,7 @@ def resolve(cfg: Config) -> tuple[Config, Resolution]:
                        else "CPU without a C compiler (cc, gcc, clang, $CC): lax.scan rollout")
     precision = sim.precision
     if precision == AUTO:
-        if executor == "native":
-            precision = "float64"
-            why.append("native C is as fast in float64 as in float32")
-        elif backend == "chain":
+        if backend == "chain":
             precision = "float32"
             why.append("float32 search, float64 final evaluation")
         else:

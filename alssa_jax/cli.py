@@ -43,10 +43,10 @@ EXIT_INTERRUPTED = 130            # 128 + SIGINT; SIGTERM gives 143
 STOP_GRACE_S = 0.8                # after the first signal, how long the run may take to stop itself
 
 # Search arm-steps per second measured on the 2-core CPU, by (backend, executor, precision), for
-# the first output line's estimate only (peers.py; native float64: the paper protocol's search,
-# 1.5e8 arm-steps in 13.9 s, benchmarks/results/paper-cpu-auto; float32 at peers.py's 1.7x).
+# the first output line's estimate only (peers.py; native: the paper protocol's search, 1.5e8
+# arm-steps in 7.3 s in float32 and 14.8 s in float64, benchmarks/results/paper-cpu-auto*).
 CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5,
-                       ("chain", "native", "float64"): 1.1e7, ("chain", "native", "float32"): 1.8e7}
+                       ("chain", "native", "float64"): 1.0e7, ("chain", "native", "float32"): 2.0e7}
 
 
 class _Parser(argparse.ArgumentParser):

@@ -44,13 +44,15 @@ def test_defaults_are_auto_and_other_values_are_refused():
         SimConfig(executor="fast")
 
 
-def test_cpu_with_a_compiler_is_chain_native_float64(host):
+def test_cpu_with_a_compiler_is_chain_native_float32_and_evaluates_in_float64(host):
     host("cpu", compiler=True)
     cfg, why = auto.resolve(Config())
-    assert sim_of(cfg) == ("chain", "native", "float64")
+    assert sim_of(cfg) == ("chain", "native", "float32")
     assert (why.backend, why.executor, why.precision) == sim_of(cfg)
-    assert "C compiler (/usr/bin/cc)" in why.reason
-    assert auto.evaluation_config(Config()) == cfg          # native float64 evaluates itself
+    assert "C compiler (/usr/bin/cc)" in why.reason and "float32 search" in why.reason
+    assert sim_of(auto.evaluation_config(Config())) == ("chain", "native", "float64")
+    f64 = Config(sim=SimConfig(precision="float64"))     # an explicit float64 search evaluates itself
+    assert auto.evaluation_config(f64) == auto.resolve(f64)[0]
 
 
 def test_cpu_without_a_compiler_is_chain_scan_float32(host):
@@ -103,10 +105,10 @@ def test_gradient_refinement_gets_the_differentiable_scan(host):
 def test_an_auto_config_and_its_resolution_share_one_engine(host):
     host("cpu")
     a = Config(sim=SimConfig(horizon=0.05))
-    b = Config(sim=SimConfig(horizon=0.05, backend="chain", executor="native", precision="float64"))
+    b = Config(sim=SimConfig(horizon=0.05, backend="chain", executor="native", precision="float32"))
     engine = get_engine(a)
     assert engine is get_engine(b)
-    assert sim_of(engine.cfg) == ("chain", "native", "float64")
+    assert sim_of(engine.cfg) == ("chain", "native", "float32")
     assert engine.resolution.executor == "native"
 
 
