@@ -466,7 +466,9 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
 
     # Full trajectories, float64: the tuned controller and the baselines at their config gains.
     t_evaluation = time.perf_counter()
-    if precompile is not None:       # compiled beside the search; its errors resurface below
+    if precompile is None:           # the search is over and its cores free: side by side now
+        precompile = _precompile_trajectories(evaluator, evaluated, side_by_side=True)
+    if precompile is not None:       # compiled in threads; their errors resurface below
         while precompile.is_alive():
             check()
             precompile.join(0.05)
@@ -608,13 +610,16 @@ def _compile_side_by_side() -> bool:
     return jax.default_backend() != "cpu"
 
 
-def _precompile_trajectories(evaluator, names) -> threading.Thread:
+def _precompile_trajectories(evaluator, names, *, side_by_side: bool | None = None) -> threading.Thread:
     """A daemon thread that compiles each controller's float64 trajectory
-    (Engine.compile_trajectory). Beside a GPU search, one thread a controller: XLA compiles
-    without the GIL, so they run side by side (three took 6.5 s side by side against 7.9 s one
-    after another on this 2-core CPU, paper.toml's scan trajectories, nothing else running);
+    (Engine.compile_trajectory). Beside a GPU search, or after any search (side_by_side=True),
+    one thread a controller: XLA and the C compiler run without the GIL, so they overlap (three
+    took 6.5 s side by side against 7.9 s one after another on a 2-core CPU, paper.toml's scan
+    trajectories; the native C ones 7.0 s against 8.5 s on this 2-core AMD EPYC, empty caches);
     beside a CPU search, one after another, to leave the search its cores. A failure is left for
     the real call to report."""
+    if side_by_side is None:
+        side_by_side = _compile_side_by_side()
     def one(name):
         try:
             evaluator.compile_trajectory(name)
@@ -622,7 +627,7 @@ def _precompile_trajectories(evaluator, names) -> threading.Thread:
             pass
 
     def work():
-        if not _compile_side_by_side():
+        if not side_by_side:
             for name in names:
                 one(name)
             return
