@@ -42,11 +42,25 @@ EXIT_NO_FINITE = 3
 EXIT_INTERRUPTED = 130            # 128 + SIGINT; SIGTERM gives 143
 STOP_GRACE_S = 0.8                # after the first signal, how long the run may take to stop itself
 
-# Search arm-steps per second measured on the 2-core CPU, by (backend, executor, precision), for
-# the first output line's estimate only (peers.py; native: the paper protocol's search, 1.5e8
-# arm-steps in 7.3 s in float32 and 14.8 s in float64, benchmarks/results/paper-cpu-auto*).
-CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5,
-                       ("chain", "native", "float64"): 1.0e7, ("chain", "native", "float32"): 2.0e7}
+# Search arm-steps per second measured on a 2-core CPU, by (backend, executor, precision), for
+# the first output line's estimate only (peers.py). Native: the paper protocol's search, 1.5e8
+# arm-steps, by the host's vector register: 64 bytes (AVX-512, Intel Xeon) 7.3 s in float32 and
+# 14.8 s in float64, 32 bytes (AVX2, AMD EPYC) 11.3 s and 26.1 s
+# (benchmarks/results/paper-cpu-auto*; scalar C, no SIMD: unmeasured, the AVX2 rate halved).
+CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5}
+NATIVE_ARM_STEPS_PER_S = {("float32", 16): 2.0e7, ("float64", 8): 1.0e7,     # by vector lanes
+                          ("float32", 8): 1.3e7, ("float64", 4): 5.7e6,
+                          ("float32", 0): 6.5e6, ("float64", 0): 2.9e6}
+
+
+def _cpu_rate(sim) -> float:
+    """The estimate's search arm-steps per second on this host's CPU for `sim` (resolved)."""
+    if sim.executor == "native":
+        from .jaxpr_to_c import default_lanes
+
+        lanes = default_lanes(sim.precision)
+        return NATIVE_ARM_STEPS_PER_S.get((sim.precision, lanes), 2.9e6)
+    return CPU_ARM_STEPS_PER_S.get((sim.backend, sim.executor, sim.precision), 1.8e5)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -129,7 +143,7 @@ def _estimate_line(cfg, config_path: str) -> str:
     """The first output line: which config, how big, and a CPU run-time estimate."""
     se = cfg.search
     arm_steps = cfg.arm_steps()
-    rate = CPU_ARM_STEPS_PER_S.get((cfg.sim.backend, cfg.sim.executor, cfg.sim.precision), 1.8e5)
+    rate = _cpu_rate(cfg.sim)
     est = arm_steps / rate
     est_s = ("under 1 s" if est < 1 else f"about {est:.0f} s" if est < 120
              else f"about {est / 60:.0f} min" if est < 7200 else f"about {est / 3600:.1f} h")
