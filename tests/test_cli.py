@@ -194,3 +194,19 @@ def test_ctrl_c_while_importing_exits_130_without_a_traceback(tmp_path):
     assert proc.returncode in (130, -signal.SIGINT), err   # -2: before Python ran a line of ours
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("lanes32, rate32, rate64", [(16, 2.0e7, 1.0e7), (8, 1.3e7, 5.7e6),
+                                                     (0, 6.5e6, 2.9e6)])
+def test_estimate_uses_the_native_rate_of_the_hosts_vector_width(monkeypatch, lanes32, rate32, rate64):
+    from types import SimpleNamespace
+
+    from alssa_jax import cli, jaxpr_to_c
+
+    monkeypatch.setattr(jaxpr_to_c, "default_lanes",
+                        lambda dtype: lanes32 // (2 if str(dtype) == "float64" else 1))
+    native = dict(backend="chain", executor="native")
+    assert cli._cpu_rate(SimpleNamespace(precision="float32", **native)) == rate32
+    assert cli._cpu_rate(SimpleNamespace(precision="float64", **native)) == rate64
+    scan = SimpleNamespace(backend="chain", executor="scan", precision="float32")
+    assert cli._cpu_rate(scan) == cli.CPU_ARM_STEPS_PER_S[("chain", "scan", "float32")]
