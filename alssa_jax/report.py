@@ -160,7 +160,9 @@ def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None,
             ax.set_xlabel("t (s)")
         axes[0, 0].legend(fontsize=7)
         fig.suptitle(title)
-        fig.tight_layout()
+        # fixed margins for this fixed 3 x 2 grid: tight_layout measured every label by drawing
+        # the figure once more (1.1 s of the five figures' 3.0 s for a 0.5 s horizon)
+        fig.subplots_adjust(left=0.075, right=0.985, bottom=0.065, top=0.92, hspace=0.28, wspace=0.22)
         fig.savefig(out / fname, dpi=110)
         written.append(fname)
     if history_best is not None and not (stop is not None and stop.is_set()):
