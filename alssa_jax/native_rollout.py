@@ -56,6 +56,11 @@ from .types import Scenario, Task
 CFLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-fno-math-errno",
           "-ffp-contract=off", "-std=gnu11")
 SYMBOL = "alssa_rollout"
+# XLA options for the programs around this executor's rollouts (the search loop, the evaluation
+# wrappers): all their arithmetic is the optimiser's update and packing, the rollouts are the C, so
+# LLVM's optimisation buys nothing there. The paper's search program compiled in 0.24 s against
+# 3.1 s, and ran 11.16 s against 11.12 s with the same result (2-core AMD EPYC).
+COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
 def compiler() -> str:
@@ -312,4 +317,4 @@ def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lane
 
 
 __all__ = ["make_metrics_fn", "make_trajectory_fn", "build", "load", "lanes_for", "compile_c",
-           "compiler", "cache_dir", "trace", "NativeFunction", "CFLAGS", "ROLLOUTS"]
+           "COMPILER_OPTIONS", "compiler", "cache_dir", "trace", "NativeFunction", "CFLAGS", "ROLLOUTS"]

@@ -135,6 +135,15 @@ class Engine:
                                              self.cfg, mesh=current_mesh(), **extra)
 
     @property
+    def compiler_options(self) -> dict | None:
+        """XLA compile options for programs built around this engine's rollouts (the executor's
+        COMPILER_OPTIONS: native C asks for no LLVM optimisation of the code around it), or None.
+        On the CPU only: on a GPU host they are unmeasured, and the defaults stay."""
+        if jax.default_backend() != "cpu":
+            return None
+        return getattr(self.executor, "COMPILER_OPTIONS", None)
+
+    @property
     def takes_fixed_scenario(self) -> bool:
         """Whether the executor builds a fixed scenario into its rollout (the kernel does)."""
         return bool(getattr(self.executor, "TAKES_FIXED_SCENARIO", False))
@@ -151,7 +160,7 @@ class Engine:
             else:
                 fn = functools.partial(rollout_trajectory, self.plant, self.controllers[name],
                                        self.task)
-            self._jitted[key] = jax.jit(fn)
+            self._jitted[key] = jax.jit(fn, compiler_options=self.compiler_options)
         return self._jitted[key]
 
     def compile_trajectory(self, name: str) -> None:

@@ -208,7 +208,8 @@ def compiled_search(engine: Engine, controller: str, optimizer: str, runs: int):
         limits = None if limits is None else jnp.asarray(limits, engine.dtype)
         bound = jnp.zeros(len(engine.controllers[controller].gain_names), engine.dtype)
         t0 = time.perf_counter()
-        executable = search.lower(keys, limits, bound, bound, strategy_params(cfg, optimizer)).compile()
+        executable = search.lower(keys, limits, bound, bound, strategy_params(cfg, optimizer)).compile(
+            compiler_options=engine.compiler_options)
         engine.cache[key] = (executable, relay, time.perf_counter() - t0)
     return engine.cache[key]
 

@@ -56,7 +56,8 @@ def test_native_float32_and_scenarios():
 
 
 def test_search_on_native_equals_scan():
-    """The compiled search calls the C through pure_callback: same seed, same result.
+    """The compiled search calls the C through pure_callback: same seed, same result (the
+    search program compiled with the native engine's compiler_options).
 
     (The horizon of the tests above, so the C comes from the cache.)
     """
@@ -65,6 +66,9 @@ def test_search_on_native_equals_scan():
                           optimizer="alssa", seed=3, quiet=True) for ex in ("scan", "native")]
     np.testing.assert_allclose(results[1].best_gains, results[0].best_gains, rtol=1e-12)
     np.testing.assert_allclose(results[1].history_best, results[0].history_best, rtol=1e-12)
+    # the programs around the C are compiled without LLVM optimisation; the scan's are not
+    assert get_engine(_cfg("native")).compiler_options == native_rollout.COMPILER_OPTIONS
+    assert get_engine(_cfg("scan")).compiler_options is None
 
 
 def test_native_trajectory_matches_scan():
