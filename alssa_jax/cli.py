@@ -451,7 +451,8 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
     optimizers = list(cfg.search.optimizers) or [cfg.search.optimizer]
     devices = contextlib.nullcontext() if cfg.search.devices == 1 else use_devices(cfg.search.devices)
     evaluated = [n for n in cfg.report.baselines if n != controller] + [controller]
-    precompile = _precompile_trajectories(evaluator, evaluated) if overlap_compile() else None
+    precompile = (_precompile_trajectories(evaluator, evaluated, side_by_side=_compile_side_by_side())
+                  if overlap_compile() else None)
     t_start = time.perf_counter()
     results = {}
     with devices:
@@ -482,10 +483,9 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
     t_evaluation = time.perf_counter()
     if precompile is None:           # the search is over and its cores free: side by side now
         precompile = _precompile_trajectories(evaluator, evaluated, side_by_side=True)
-    if precompile is not None:       # compiled in threads; their errors resurface below
-        while precompile.is_alive():
-            check()
-            precompile.join(0.05)
+    while precompile.is_alive():     # compiled in threads; their errors resurface below
+        check()
+        precompile.join(0.05)
     trajs, metrics = {}, {}
     for name in cfg.report.baselines:
         if name != controller:
@@ -624,16 +624,14 @@ def _compile_side_by_side() -> bool:
     return jax.default_backend() != "cpu"
 
 
-def _precompile_trajectories(evaluator, names, *, side_by_side: bool | None = None) -> threading.Thread:
+def _precompile_trajectories(evaluator, names, *, side_by_side: bool) -> threading.Thread:
     """A daemon thread that compiles each controller's float64 trajectory
-    (Engine.compile_trajectory). Beside a GPU search, or after any search (side_by_side=True),
-    one thread a controller: XLA and the C compiler run without the GIL, so they overlap (three
+    (Engine.compile_trajectory). side_by_side (beside a GPU search, and after any search): one
+    thread a controller: XLA and the C compiler run without the GIL, so they overlap (three
     took 6.5 s side by side against 7.9 s one after another on a 2-core CPU, paper.toml's scan
     trajectories; the native C ones 7.0 s against 8.5 s on this 2-core AMD EPYC, empty caches);
-    beside a CPU search, one after another, to leave the search its cores. A failure is left for
-    the real call to report."""
-    if side_by_side is None:
-        side_by_side = _compile_side_by_side()
+    else (beside a CPU search) one after another, to leave the search its cores. A failure is
+    left for the real call to report."""
     def one(name):
         try:
             evaluator.compile_trajectory(name)
