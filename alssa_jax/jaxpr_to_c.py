@@ -27,9 +27,11 @@ PRIMITIVES                              the primitive names with a C rule
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
+import gc
 import math
 from typing import Any, Callable
 
@@ -100,22 +102,35 @@ class _Lit(str):
 
 class _Vec(str):
     """A C expression of a lanes vector type (a value that differs between rows)."""
+    __slots__ = ()
 
 
 class _Ref(str):
-    """Element `idx` of a C array `arr` (a scan's stacked outputs): outputs copy them in loops."""
-    arr: str
-    idx: int
+    """`arr[idx]`, element idx of a C array arr (a scan's stacked outputs): outputs copy them in
+    loops. arr and idx are read back from the text, so making one costs no more than a str."""
+    __slots__ = ()
+
+    @property
+    def arr(self) -> str:
+        return self[:self.index("[")]
+
+    @property
+    def idx(self) -> int:
+        return int(self[self.index("[") + 1:-1])
 
 
 class _VecRef(_Vec, _Ref):
-    pass
+    __slots__ = ()
 
 
-def _ref(arr: str, idx: int, vary: bool) -> str:
-    obj = (_VecRef if vary else _Ref)(f"{arr}[{idx}]")
-    obj.arr, obj.idx = arr, idx
-    return obj
+def _ref(arr: str, idx, vary: bool) -> str:
+    return (_VecRef if vary else _Ref)(f"{arr}[{idx}]")
+
+
+def _stacked(arr: str, size: int, vary: bool) -> np.ndarray:
+    """The elements arr[0] .. arr[size - 1] as a 1-D object array (a scan's stacked output)."""
+    cls = _VecRef if vary else _Ref
+    return _objects([cls(f"{arr}[{j}]") for j in range(size)])
 
 
 def _varying(e) -> bool:
@@ -366,6 +381,23 @@ class _Emitter:
         self.count = 0
         self.lanes = lanes
         self.frees: dict[int, list[str]] = {}     # heap arrays to free at the end of a block
+        self.stacks: dict[int, tuple] = {}        # id(elements) -> (elements, C array, varying)
+
+    def stack(self, arr: str, size: int, vary: bool) -> np.ndarray:
+        """The elements of C array arr (_stacked), remembered so that an output that is the whole
+        array, in order, is copied by one loop without looking at its elements (whole_stack)."""
+        elems = _stacked(arr, size, vary)
+        self.stacks[id(elems)] = (elems, arr, vary)
+        return elems
+
+    def whole_stack(self, elems: np.ndarray) -> tuple[str, bool] | None:
+        """(C array, varying) if elems is every element of a stack, in order; else None."""
+        base = elems if elems.base is None else elems.base
+        hit = self.stacks.get(id(base))
+        if (hit is None or hit[0] is not base or elems.size != base.size or not elems.flags.c_contiguous
+                or elems.__array_interface__["data"][0] != base.__array_interface__["data"][0]):
+            return None
+        return hit[1], hit[2]
 
     def heap_array(self, ctype_: str, name: str, size: int) -> None:
         """`ctype_ name[size]` on the heap (big stacked scan outputs would overflow a stack)."""
@@ -774,7 +806,7 @@ def _scan(em, eqn, ins):
             em.assign(carry, outs[:nk])
         em.end_block()
         em.line("}")
-        stacked = [Val(_objects((_ref(arr, j, vary) for j in range(length * inner)), aval.shape), aval.dtype)
+        stacked = [Val(em.stack(arr, length * inner, vary).reshape(aval.shape), aval.dtype)
                    for arr, inner, aval, vary in ys]
         return [*carry, *stacked], needed
 
@@ -913,8 +945,10 @@ def _body(closed_jaxpr, t, lanes: int) -> str:
     outs = em.closed(closed_jaxpr, args)
     offset = 0
     for o in outs:
+        whole = em.whole_stack(o.elems)
         elems = o.flat()
-        for start, count, arr in _runs(elems):
+        runs = [(0, len(elems), whole[0])] if whole else _runs(elems)
+        for start, count, arr in runs:
             if arr is None:
                 es, at = [elems[start]], f"{offset}"
             else:                     # a contiguous run of a stacked scan output: one loop
@@ -945,16 +979,31 @@ def _runs(elems: list):
     while i < len(elems):
         e = elems[i]
         if isinstance(e, _Ref):
-            j = i + 1
-            while (j < len(elems) and isinstance(elems[j], _Ref) and elems[j].arr == e.arr
-                   and elems[j].idx == e.idx + (j - i) and _varying(elems[j]) == _varying(e)):
+            arr, idx, vary, j = e.arr, e.idx, _varying(e), i + 1
+            prefix = arr + "["
+            while (j < len(elems) and isinstance(elems[j], _Ref) and _varying(elems[j]) == vary
+                   and elems[j] == f"{prefix}{idx + (j - i)}]"):
                 j += 1
             if j - i > 1:
-                yield i, j - i, e.arr
+                yield i, j - i, arr
                 i = j
                 continue
         yield i, 1, None
         i += 1
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """Python's cycle collector off for a while: emitting builds hundreds of thousands of
+    short-lived strings (a trajectory's stacked outputs) that hold no cycles, and the
+    collector's passes over them took half the emitting time."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def emit_c(closed_jaxpr, name: str, lanes: int | None = None) -> str:
@@ -965,6 +1014,11 @@ def emit_c(closed_jaxpr, name: str, lanes: int | None = None) -> str:
     parallel over `threads` OpenMP threads (<= 0: OpenMP's default, all cores). lanes: rows per
     vector call (None: default_lanes(T); 0: one row at a time, scalar C).
     """
+    with _gc_paused():
+        return _emit_c(closed_jaxpr, name, lanes)
+
+
+def _emit_c(closed_jaxpr, name: str, lanes: int | None) -> str:
     t = packed_dtype(closed_jaxpr)
     tc = ctype(t)
     n_in, n_out = row_sizes(closed_jaxpr)

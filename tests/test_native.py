@@ -125,6 +125,33 @@ def test_emitter_rules_against_jax(lanes):
     np.testing.assert_allclose(fn(np.stack(rows)), np.stack(want), rtol=1e-13, atol=1e-15)
 
 
+def _stacked_probe(x):
+    """A scan's stacked outputs returned whole, reversed, sliced, transposed and picked."""
+    def step(c, _):
+        c = jnp.tanh(c * 1.3) + 0.1
+        return c, (c, c[0] * 2.0)
+    _, (ys, y0) = jax.lax.scan(step, x, None, length=7)
+    return ys, y0, ys[::-1], ys[2:5], ys.T, jnp.stack([y0[3], y0[1], y0[1]])
+
+
+@pytest.mark.parametrize("lanes", [0, None])
+def test_scan_stacked_outputs(lanes):
+    """Stacked scan outputs copied to `out`: whole ones by one loop (no per-element lines), the
+    rest element by element or in runs; all equal JAX's."""
+    jax.config.update("jax_enable_x64", True)
+    x = jnp.asarray([0.3, -1.2, 0.0])
+    closed = jax.make_jaxpr(_stacked_probe)(x)
+    source = jaxpr_to_c.emit_c(closed, "f", lanes=lanes)
+    assert source.count("for (int64_t j = 0; j < 21; ++j)") == 1     # ys whole: one loop
+    assert source.count("for (int64_t j = 0; j < 7; ++j)") == 1      # y0 whole
+    assert source.count("for (int64_t j = 0; j < 9; ++j)") == 1      # ys[2:5]: one run
+    fn = native_rollout.load(closed, lanes=lanes)
+    rows = np.stack([np.asarray(x) * (1.0 + 0.2 * r) for r in range(11)])
+    want = np.stack([np.concatenate([np.asarray(a).reshape(-1) for a in _stacked_probe(jnp.asarray(r))])
+                     for r in rows])
+    np.testing.assert_allclose(fn(rows), want, rtol=1e-13, atol=1e-15)
+
+
 def test_lanes_equal_scalar_c():
     """The vector build (libmvec transcendentals) against one row a call, every metric."""
     engine = get_engine(_cfg("native"))
