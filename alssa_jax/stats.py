@@ -2,7 +2,9 @@
 
 Inputs are best-so-far histories (T, K): T iterations, K runs (seeds) of one optimiser.
 scipy is already installed with JAX (jax and jaxlib require it); its Mann-Whitney U test is the
-reference implementation of the rank-sum test, with exact p-values for small samples.
+reference implementation of the rank-sum test, with exact p-values for small samples. It is
+imported by rank_sum alone: importing scipy.stats takes 1.5 s, which every alssa-tune run paid
+(search imports iterations_to_within from here) though only the optimiser comparison uses it.
 """
 
 from __future__ import annotations
@@ -10,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy import stats as _scipy_stats
 
 
 def iterations_to_within(history_best: np.ndarray, rel: float = 0.01) -> np.ndarray:
@@ -34,8 +35,19 @@ def evaluations_to_target(history_best: np.ndarray, target: float, population: i
 
 def quartiles(x: np.ndarray) -> tuple[float, float, float]:
     """(q1, median, q3) of a sample; +inf counts as the largest value."""
-    q = np.quantile(np.asarray(x, dtype=float), [0.25, 0.5, 0.75], method="linear")
-    return float(q[0]), float(q[1]), float(q[2])
+    xs = np.sort(np.asarray(x, dtype=float).reshape(-1))
+    out = []
+    for pos in (0.25 * (xs.size - 1), 0.5 * (xs.size - 1), 0.75 * (xs.size - 1)):
+        lo, frac = int(np.floor(pos)), pos - np.floor(pos)
+        # numpy's linear interpolation, except that it never forms 0 * inf (NaN): a quantile
+        # on a sample point is that point, and one between a value and +inf is +inf
+        if frac == 0:
+            out.append(float(xs[lo]))
+        elif np.isposinf(xs[lo + 1]):
+            out.append(float("inf"))
+        else:
+            out.append(float(xs[lo] + (xs[lo + 1] - xs[lo]) * frac))
+    return out[0], out[1], out[2]
 
 
 def rank_sum(x: np.ndarray, best: np.ndarray) -> tuple[float, float]:
@@ -53,7 +65,9 @@ def rank_sum(x: np.ndarray, best: np.ndarray) -> tuple[float, float]:
     finite = finite[np.isfinite(finite)]
     big = (np.max(np.abs(finite)) + 1.0) * 2.0 if finite.size else 1.0
     xs, bs = np.where(np.isposinf(x), big, x), np.where(np.isposinf(best), big, best)
-    res = _scipy_stats.mannwhitneyu(xs, bs, alternative="two-sided")
+    from scipy import stats as scipy_stats
+
+    res = scipy_stats.mannwhitneyu(xs, bs, alternative="two-sided")
     return float(res.pvalue), float(res.statistic / (len(x) * len(best)))
 
 
