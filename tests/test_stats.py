@@ -81,3 +81,16 @@ def test_a_run_does_not_import_scipy():
             "print(any(m == 'scipy.stats' or m.startswith('scipy.stats.') for m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_convergence_bands_figure(tmp_path):
+    """One panel a problem, a median line and IQR band an optimiser; +inf runs do not break it."""
+    from alssa_jax.stats import convergence_bands
+
+    rng = np.random.default_rng(0)
+    hist = np.minimum.accumulate(rng.uniform(0.1, 1.0, (20, 5)), axis=0)
+    diverged = hist.copy()
+    diverged[:, 0] = np.inf
+    path = convergence_bands({"sphere": {"a": hist, "b": hist * 0.5},
+                              "tuning": {"a": diverged, "b": -hist}}, tmp_path / "bands.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
