@@ -110,6 +110,7 @@ class NativeFunction:
     compile_seconds: float      # 0.0 when the shared object came from the cache
     lanes: int                  # rows a vector call runs (0: scalar C)
     threads: int = 0            # OpenMP threads a call uses; 0: all cores (OMP_NUM_THREADS)
+    out_shape: Any = None       # build(): one rollout's outputs as a pytree of ShapeDtypeStruct
 
     def __call__(self, packed: np.ndarray) -> np.ndarray:
         packed = np.ascontiguousarray(packed, dtype=self.dtype)
@@ -178,11 +179,13 @@ def _example(controller: Controller, dtype, make=jnp.zeros):
     return gains, Scenario(make((6,), dtype), make((6,), dtype), **scalars)
 
 
-def trace(plant, controller: Controller, task: Task, dtype, kind: str = "metrics"):
-    """The closed jaxpr of one rollout (ROLLOUTS[kind]): (gains, scenario) leaves -> output leaves."""
+def trace(plant, controller: Controller, task: Task, dtype, kind: str = "metrics", *,
+          return_shape: bool = False):
+    """The closed jaxpr of one rollout (ROLLOUTS[kind]): (gains, scenario) leaves -> output leaves;
+    with return_shape, (closed jaxpr, the outputs' pytree of ShapeDtypeStruct) from one trace."""
     rollout = functools.partial(ROLLOUTS[kind], plant, controller, task)
     with jax.enable_x64(np.dtype(dtype) == np.float64):   # trace in the rollout's own precision
-        return jax.make_jaxpr(rollout)(*_example(controller, dtype))
+        return jax.make_jaxpr(rollout, return_shape=return_shape)(*_example(controller, dtype))
 
 
 _BUILT: dict[tuple, NativeFunction] = {}
@@ -215,7 +218,10 @@ def build(plant, controller: Controller, task: Task, dtype, *, lanes: int | None
             raise ConfigError(f"sim.executor = 'native' needs sim.backend = 'chain', got "
                               f"{plant.backend.name!r} (the MJX pipeline has gathers the C emitter "
                               f"does not translate)")
-        _BUILT[key] = load(trace(plant, controller, task, dtype, kind), lanes=lanes)
+        closed, out_shape = trace(plant, controller, task, dtype, kind, return_shape=True)
+        native = load(closed, lanes=lanes)
+        native.out_shape = out_shape
+        _BUILT[key] = native
     return _BUILT[key]
 
 
@@ -286,9 +292,7 @@ def make_trajectory_fn(plant, controller: Controller, task: Task, cfg: Config):
 def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lanes: int | None = None):
     dtype = np.dtype(np.float64 if cfg.sim.precision == "float64" else np.float32)
     native = build(plant, controller, task, dtype, lanes=lanes, kind=kind)
-    template = jax.eval_shape(functools.partial(ROLLOUTS[kind], plant, controller, task),
-                              *_example(controller, dtype, jax.ShapeDtypeStruct))
-    out_leaves, out_tree = jax.tree_util.tree_flatten(template)
+    out_leaves, out_tree = jax.tree_util.tree_flatten(native.out_shape)   # traced once, by build
     in_shapes = [x.shape for x in jax.tree_util.tree_leaves(_example(controller, dtype, jax.ShapeDtypeStruct))]
 
     def fn(gains, scenarios):
