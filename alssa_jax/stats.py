@@ -33,21 +33,29 @@ def evaluations_to_target(history_best: np.ndarray, target: float, population: i
     return np.where(hit.any(axis=0), (first + 1.0) * population, np.nan)
 
 
+def _quantiles(x: np.ndarray, qs, axis: int = -1) -> np.ndarray:
+    """numpy's linear quantiles of x along axis, except that +inf counts as the largest value
+    and never forms 0 * inf (NaN): a quantile on a sample point is that point, and one between a
+    value and +inf is +inf. Returns (len(qs), *the other axes)."""
+    xs = np.moveaxis(np.sort(np.asarray(x, dtype=float), axis=axis), axis, 0)
+    out = []
+    for q in qs:
+        pos = q * (xs.shape[0] - 1)
+        lo = int(np.floor(pos))
+        frac = pos - lo
+        if frac == 0:
+            out.append(xs[lo])
+            continue
+        low, high = xs[lo], xs[lo + 1]
+        with np.errstate(invalid="ignore"):
+            out.append(np.where(np.isposinf(high), np.inf, low + (high - low) * frac))
+    return np.stack(out)
+
+
 def quartiles(x: np.ndarray) -> tuple[float, float, float]:
     """(q1, median, q3) of a sample; +inf counts as the largest value."""
-    xs = np.sort(np.asarray(x, dtype=float).reshape(-1))
-    out = []
-    for pos in (0.25 * (xs.size - 1), 0.5 * (xs.size - 1), 0.75 * (xs.size - 1)):
-        lo, frac = int(np.floor(pos)), pos - np.floor(pos)
-        # numpy's linear interpolation, except that it never forms 0 * inf (NaN): a quantile
-        # on a sample point is that point, and one between a value and +inf is +inf
-        if frac == 0:
-            out.append(float(xs[lo]))
-        elif np.isposinf(xs[lo + 1]):
-            out.append(float("inf"))
-        else:
-            out.append(float(xs[lo] + (xs[lo + 1] - xs[lo]) * frac))
-    return out[0], out[1], out[2]
+    q1, med, q3 = _quantiles(np.asarray(x, dtype=float).reshape(-1), (0.25, 0.5, 0.75))
+    return float(q1), float(med), float(q3)
 
 
 def rank_sum(x: np.ndarray, best: np.ndarray) -> tuple[float, float]:
@@ -144,7 +152,7 @@ def convergence_bands(problems: dict[str, dict[str, np.ndarray]], path: Path) ->
         positive = True
         for name, h in hists.items():
             h = np.asarray(h, dtype=float)
-            q1, med, q3 = np.quantile(h, [0.25, 0.5, 0.75], axis=1)
+            q1, med, q3 = _quantiles(h, (0.25, 0.5, 0.75), axis=1)   # +inf: largest, no NaN
             t = np.arange(h.shape[0])
             ax.plot(t, med, label=name)
             ax.fill_between(t, q1, q3, alpha=0.2)

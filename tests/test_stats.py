@@ -53,6 +53,10 @@ def test_evaluations_to_target_and_quartiles():
     assert quartiles(np.array([1.0, np.inf, np.inf])) == (np.inf, np.inf, np.inf)
     x = np.random.default_rng(0).normal(size=13)
     assert quartiles(x) == pytest.approx(tuple(np.quantile(x, [0.25, 0.5, 0.75])), rel=1e-12)
+    from alssa_jax.stats import _quantiles
+    h = np.random.default_rng(1).normal(size=(7, 9))
+    np.testing.assert_allclose(_quantiles(h, (0.25, 0.5, 0.75), axis=1),
+                               np.quantile(h, [0.25, 0.5, 0.75], axis=1), rtol=1e-12)
 
 
 def test_compare_rows_on_a_hand_made_table():
@@ -83,6 +87,7 @@ def test_a_run_does_not_import_scipy():
     assert out.stdout.strip() == "False"
 
 
+@pytest.mark.filterwarnings("error")
 def test_convergence_bands_figure(tmp_path):
     """One panel a problem, a median line and IQR band an optimiser; +inf runs do not break it."""
     from alssa_jax.stats import convergence_bands
