@@ -606,15 +606,14 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
 
 
 def overlap_compile() -> bool:
-    """Whether alssa-tune compiles the float64 trajectories while the search runs: where the
-    search leaves host cores idle (a GPU search, or a CPU with 8 or more cores). On a small CPU
-    the compile would slow the search it overlaps. ALSSA_JAX_OVERLAP_COMPILE=0/1 forces it."""
-    forced = os.environ.get("ALSSA_JAX_OVERLAP_COMPILE")
-    if forced in ("0", "1"):
-        return forced == "1"
-    import jax
-
-    return jax.default_backend() != "cpu" or (os.cpu_count() or 1) >= 8
+    """Whether alssa-tune compiles the float64 trajectories while the search runs: yes, unless
+    ALSSA_JAX_OVERLAP_COMPILE=0 (then after the search, side by side). Even on a 2-core CPU,
+    where the compile takes a core from the search for a while, overlapping won (2-core AMD
+    EPYC, empty caches / second run, process wall: paper.toml 25.4 -> 22.3 s / 18.8-19.3 -> 19.0-19.4 s,
+    smoke.toml 12.1 -> 9.9 s / 7.1 -> 7.0 s, smoke with the scan executor 20.8 -> 17.4 s /
+    17.0 -> 16.6 s): the compile's seconds hide behind the search's, and it costs the search
+    less than it saves."""
+    return os.environ.get("ALSSA_JAX_OVERLAP_COMPILE") != "0"
 
 
 def _compile_side_by_side() -> bool:
