@@ -51,9 +51,12 @@ from .closed_loop import rollout_metrics, rollout_trajectory
 from .plant import complete_scenario
 from .types import Scenario, Task
 
-# -O3 and the host's vector units; no -ffast-math (NaN/Inf honoured); no FMA contraction, so the
-# C rounds like the scan rollout's XLA code.
-CFLAGS = ("-O3", "-march=native", "-fopenmp", "-fPIC", "-shared", "-fno-math-errno",
+# -O2 and the host's vector units; no -ffast-math (NaN/Inf honoured); no FMA contraction, so the
+# C rounds like the scan rollout's XLA code. -O2, not -O3: the lanes are explicit vector types, so
+# -O3's extra loop vectorising and unrolling buys nothing; on the 2-core AMD EPYC (gcc 12) the
+# paper's float32 search C built in 2.8 s against 3.9 s and ran 21.1 against 21.8 ms a call (30
+# rollouts, 10 s), float64 and the scalar trajectories equal, outputs bit-identical.
+CFLAGS = ("-O2", "-march=native", "-fopenmp", "-fPIC", "-shared", "-fno-math-errno",
           "-ffp-contract=off", "-std=gnu11")
 SYMBOL = "alssa_rollout"
 # XLA options for the programs around this executor's rollouts (the search loop, the evaluation
