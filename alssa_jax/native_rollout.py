@@ -27,13 +27,17 @@ cache_dir()                                     where sources and shared objects
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import ctypes
 import functools
 import hashlib
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,6 +128,46 @@ class NativeFunction:
         return out.reshape(*lead, self.n_out)
 
 
+_BUILD_PREFIX = ".build-"         # cache_dir()/.build-<pid>-*: one C build in flight
+_BUILDS: dict[int, tuple[subprocess.Popen, Path]] = {}   # the builds in flight, by id(process)
+_BUILDS_LOCK = threading.Lock()
+_STOPPED = False                  # stop_builds ran: the process is exiting
+
+
+def stop_builds() -> None:
+    """Kill the C compilers still running and remove their build folders: at exit (atexit) and
+    before alssa-tune's hard exit on Ctrl-C, so that an interrupted run leaves no compiler
+    running on and nothing half-built in the cache."""
+    global _STOPPED
+    with _BUILDS_LOCK:
+        _STOPPED = True                              # and no new build starts
+        builds = list(_BUILDS.values())
+        _BUILDS.clear()
+    for proc, tmp in builds:
+        with contextlib.suppress(OSError):
+            os.killpg(proc.pid, signal.SIGKILL)     # cc and its cc1 / as / ld: one session
+        with contextlib.suppress(subprocess.SubprocessError, OSError):
+            proc.wait(timeout=1)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+atexit.register(stop_builds)
+
+
+def _sweep_stale_builds(directory: Path) -> None:
+    """Remove the build folders of processes that are gone (killed before they could clean up)."""
+    for entry in directory.glob(f"{_BUILD_PREFIX}*"):
+        pid = entry.name[len(_BUILD_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(entry, ignore_errors=True)
+        except OSError:
+            pass                                     # alive (another user's): leave it
+
+
 def compile_c(source: str) -> tuple[Path, float]:
     """The shared object of `source`, compiled into the cache unless already there.
 
@@ -136,18 +180,35 @@ def compile_c(source: str) -> tuple[Path, float]:
     if so.exists():
         return so, 0.0
     directory.mkdir(parents=True, exist_ok=True)
+    _sweep_stale_builds(directory)
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        src = Path(tmp) / "rollout.c"
+    if _STOPPED:
+        raise RuntimeError("native rollout: the process is exiting; no new C build")
+    tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{os.getpid()}-", dir=directory))
+    try:
+        src = tmp / "rollout.c"
         src.write_text(source)
-        out = Path(tmp) / "rollout.so"
-        proc = subprocess.run([cc, *CFLAGS, "-o", str(out), str(src), "-lm"],
-                              capture_output=True, text=True)
+        out = tmp / "rollout.so"
+        # its own session: a Ctrl-C reaches alssa-tune alone, which then stops the build itself
+        proc = subprocess.Popen([cc, *CFLAGS, "-o", str(out), str(src), "-lm"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+        with _BUILDS_LOCK:
+            _BUILDS[id(proc)] = (proc, tmp)
+            if _STOPPED:                             # exiting: this build is not wanted
+                with contextlib.suppress(OSError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+        try:
+            stdout, stderr = proc.communicate()
+        finally:
+            with _BUILDS_LOCK:
+                _BUILDS.pop(id(proc), None)
         if proc.returncode != 0:
-            tail = (proc.stderr or proc.stdout).strip().splitlines()[-5:]
+            tail = (stderr or stdout).strip().splitlines()[-5:]
             raise RuntimeError(f"native rollout: {cc} failed ({proc.returncode}): " + " | ".join(tail))
         (directory / f"rollout-{key}.c").write_text(source)
         os.replace(out, so)                      # atomic: concurrent builders agree
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return so, time.perf_counter() - start
 
 

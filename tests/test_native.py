@@ -6,6 +6,8 @@ against JAX on a small function of their own.
 """
 
 import dataclasses
+import os
+import time
 
 import jax
 import jax.numpy as jnp
@@ -203,3 +205,63 @@ def test_shared_object_is_cached_by_source(monkeypatch, tmp_path):
     assert first.path == second.path and first.path.parent == tmp_path / "native"
     assert [p.suffix for p in sorted(first.path.parent.iterdir())] == [".c", ".so"]
     np.testing.assert_allclose(second(np.asarray([[0.0, 1.0]])), [[2.0, 2.0 * np.e]], rtol=1e-15)
+
+
+def test_stop_builds_kills_the_compiler_and_leaves_no_build_folder(monkeypatch, tmp_path):
+    """What an interrupted run calls (atexit, and before alssa-tune's hard exit): the C compiler in
+    flight is killed with its children, its build folder removed, and no new build starts."""
+    import shutil
+    import threading
+
+    monkeypatch.setenv("ALSSA_JAX_CACHE", str(tmp_path))
+    slow = tmp_path / "slow-cc"
+    slow.write_text(f"#!/bin/sh\n[ \"$1\" = --version ] && exec {shutil.which('cc')} --version\n"
+                    "sleep 60\n")
+    slow.chmod(0o755)
+    monkeypatch.setenv("CC", str(slow))
+    monkeypatch.setattr(native_rollout, "_STOPPED", False)
+    errors = []
+
+    def build():
+        try:
+            native_rollout.compile_c("int f(void) { return 1; }\n")
+        except RuntimeError as exc:
+            errors.append(str(exc))
+
+    thread = threading.Thread(target=build, daemon=True)
+    thread.start()
+    for _ in range(200):                                      # until the compiler is running
+        if native_rollout._BUILDS:
+            break
+        time.sleep(0.02)
+    (proc, folder), = native_rollout._BUILDS.values()
+    assert folder.is_dir() and folder.name.startswith(".build-")
+    start = time.monotonic()
+    native_rollout.stop_builds()
+    thread.join(5)
+    assert not thread.is_alive() and time.monotonic() - start < 3
+    assert proc.poll() is not None and not folder.exists()
+    assert errors and "failed" in errors[0]
+    assert list((tmp_path / "native").iterdir()) == []        # nothing half-built in the cache
+    with pytest.raises(RuntimeError, match="exiting"):
+        native_rollout.compile_c("int g(void) { return 2; }\n")
+
+
+def test_stale_build_folders_are_swept(monkeypatch, tmp_path):
+    """A build folder of a process that is gone (killed before it could clean up) is removed by
+    the next build; one of a live process, and anything not named like a build, are kept."""
+    import subprocess
+
+    monkeypatch.setenv("ALSSA_JAX_CACHE", str(tmp_path))
+    native = tmp_path / "native"
+    native.mkdir()
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    dead = native / f".build-{gone.pid}-abc"
+    live = native / f".build-{os.getppid()}-def"
+    other = native / "notes"
+    for d in (dead, live, other):
+        d.mkdir()
+        (d / "rollout.c").write_text("x")
+    native_rollout.compile_c("int h(void) { return 3; }\n")
+    assert not dead.exists() and live.exists() and other.exists()
