@@ -199,6 +199,11 @@ def compile_c(source: str) -> tuple[Path, float]:
                     os.killpg(proc.pid, signal.SIGKILL)
         try:
             stdout, stderr = proc.communicate()
+        except BaseException:                        # e.g. KeyboardInterrupt in a library call
+            with contextlib.suppress(OSError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            raise
         finally:
             with _BUILDS_LOCK:
                 _BUILDS.pop(id(proc), None)
