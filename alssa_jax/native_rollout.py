@@ -23,6 +23,7 @@ lanes_for(dtype, lanes=None)                    rollouts a vector call runs (0: 
 compiler()                                      the C compiler command, or ConfigError
 toolchain_works()                               whether it builds an OpenMP shared object here
 cache_dir()                                     where sources and shared objects are kept
+stop_builds()                                   kill the C builds in flight (at exit, on Ctrl-C)
 """
 
 from __future__ import annotations
@@ -390,4 +391,5 @@ def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lane
 
 
 __all__ = ["make_metrics_fn", "make_trajectory_fn", "build", "load", "lanes_for", "compile_c",
-           "COMPILER_OPTIONS", "compiler", "cache_dir", "trace", "NativeFunction", "CFLAGS", "ROLLOUTS"]
+           "COMPILER_OPTIONS", "compiler", "cache_dir", "trace", "NativeFunction", "CFLAGS", "ROLLOUTS",
+           "stop_builds"]
