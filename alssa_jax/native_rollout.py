@@ -135,6 +135,12 @@ _BUILDS_LOCK = threading.Lock()
 _STOPPED = False                  # stop_builds ran: the process is exiting
 
 
+def _kill_build(proc: subprocess.Popen) -> None:
+    """SIGKILL to the build's session: cc and its cc1 / as / ld (gone already: nothing to do)."""
+    with contextlib.suppress(OSError):
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
 def stop_builds() -> None:
     """Kill the C compilers still running and remove their build folders: at exit (atexit) and
     before alssa-tune's hard exit on Ctrl-C, so that an interrupted run leaves no compiler
@@ -145,8 +151,7 @@ def stop_builds() -> None:
         builds = list(_BUILDS.values())
         _BUILDS.clear()
     for proc, tmp in builds:
-        with contextlib.suppress(OSError):
-            os.killpg(proc.pid, signal.SIGKILL)     # cc and its cc1 / as / ld: one session
+        _kill_build(proc)
         with contextlib.suppress(subprocess.SubprocessError, OSError):
             proc.wait(timeout=1)
         shutil.rmtree(tmp, ignore_errors=True)
@@ -182,9 +187,9 @@ def compile_c(source: str) -> tuple[Path, float]:
         return so, 0.0
     directory.mkdir(parents=True, exist_ok=True)
     _sweep_stale_builds(directory)
-    start = time.perf_counter()
     if _STOPPED:
         raise RuntimeError("native rollout: the process is exiting; no new C build")
+    start = time.perf_counter()
     tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{os.getpid()}-", dir=directory))
     try:
         src = tmp / "rollout.c"
@@ -196,13 +201,11 @@ def compile_c(source: str) -> tuple[Path, float]:
         with _BUILDS_LOCK:
             _BUILDS[id(proc)] = (proc, tmp)
             if _STOPPED:                             # exiting: this build is not wanted
-                with contextlib.suppress(OSError):
-                    os.killpg(proc.pid, signal.SIGKILL)
+                _kill_build(proc)
         try:
             stdout, stderr = proc.communicate()
         except BaseException:                        # e.g. KeyboardInterrupt in a library call
-            with contextlib.suppress(OSError):
-                os.killpg(proc.pid, signal.SIGKILL)
+            _kill_build(proc)
             proc.wait()
             raise
         finally:
