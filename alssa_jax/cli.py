@@ -7,7 +7,8 @@ sibling first, which is renamed into place at the end onto a name that must not 
 RENAME_NOREPLACE), so it never replaces anything it did not create. `--force` replaces only a DIR
 an earlier alssa-tune wrote (result.json signed `"written_by": "alssa-tune"`, nothing but its own
 file names inside), and never /, $HOME, the current directory, the config's directory or a parent
-of either.
+of either. An empty directory given as DIR (mkdir out; alssa-tune --out out) is filled without
+--force, if it is still the same empty directory at the end.
 
 Exit codes: 0 done; 2 a bad input (config, --set, --seed, --out, devices), one line naming it,
 found before any work; 3 the search found no candidate with a finite J (every rollout diverged),
@@ -32,6 +33,7 @@ import os
 import platform
 import shutil
 import signal
+import stat
 import sys
 import threading
 import time
@@ -197,7 +199,7 @@ def _main(args, state: _RunState) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{int(time.time() * 1e3)}"
     try:                       # every --out problem is found here, before any work
-        check_out(out, Path(args.config), args.force)
+        empty_out = check_out(out, Path(args.config), args.force)
         state.tmp = tmp
         state.created = make_parents(out)
         tmp.mkdir()
@@ -242,7 +244,7 @@ def _main(args, state: _RunState) -> int:
             return _fail(str(error))
         raise error
     try:
-        finish_out(tmp, out, args.force)
+        finish_out(tmp, out, args.force, empty_out)
     except OutError as exc:
         return _fail(str(exc))
     print(outcome["summary"])
@@ -318,14 +320,33 @@ def _protected(out: Path, config: Path) -> str | None:
     return None
 
 
-def check_out(out: Path, config: Path, force: bool) -> None:
-    """Refuse, before any work, a --out that cannot be written or must not be replaced."""
+def _empty_dir_id(path: Path) -> tuple[int, ...] | None:
+    """(st_dev, st_ino, st_ctime_ns) of path if it is a real, empty directory, else None (the
+    change time tells a directory made anew under a reused inode number, or touched since)."""
+    try:
+        st = os.lstat(path)
+        if not stat.S_ISDIR(st.st_mode):
+            return None
+        with os.scandir(path) as entries:
+            if any(entries):
+                return None
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino, st.st_ctime_ns
+
+
+def check_out(out: Path, config: Path, force: bool) -> tuple[int, ...] | None:
+    """Refuse, before any work, a --out that cannot be written or must not be replaced.
+
+    Returns the identity (_empty_dir_id) of an empty directory the user gave as --out, which the
+    run may fill (nothing in it to lose), else None."""
     why = _protected(out, config)
     if why:
         raise OutError(f"--out {out}: {why}; alssa-tune never replaces it")
     if out.is_symlink():
         raise OutError(f"--out {out}: is a symbolic link; give a new directory")
-    if out.exists():
+    empty = _empty_dir_id(out)
+    if out.exists() and empty is None:
         if not out.is_dir():
             raise OutError(f"--out {out}: exists and is not a directory; give a new directory")
         if not force:
@@ -342,6 +363,7 @@ def check_out(out: Path, config: Path, force: bool) -> None:
             if not os.access(parent, os.W_OK | os.X_OK):
                 raise OutError(f"--out {out}: {parent} is not writable")
             break
+    return empty
 
 
 def make_parents(path: Path) -> list[Path]:
@@ -371,13 +393,24 @@ def rename_noreplace(src: Path, dst: Path) -> None:
     os.rename(src, dst)
 
 
-def finish_out(tmp: Path, out: Path, force: bool) -> None:
-    """Move the finished run from tmp to out, replacing only a DIR an earlier alssa-tune wrote.
+def finish_out(tmp: Path, out: Path, force: bool, empty: tuple[int, ...] | None = None) -> None:
+    """Move the finished run from tmp to out, replacing only a DIR an earlier alssa-tune wrote,
+    or the empty directory `empty` (check_out's identity of it) the user gave before the run.
 
-    Never replaces what this run did not create: a DIR that appeared during the run, or one whose
-    contents changed from alssa-tune's, is left alone and this run's files stay in tmp (OutError).
+    Never replaces what this run did not create: a DIR that appeared during the run, one whose
+    contents changed from alssa-tune's, or a given empty one that is no longer the same empty
+    directory, is left alone and this run's files stay in tmp (OutError).
     """
     kept = f"this run's files are in {tmp}"
+    if empty is not None:
+        if _empty_dir_id(out) != empty:
+            raise OutError(f"--out {out}: changed during the run (no longer the empty directory "
+                           f"it was); left alone; {kept}")
+        try:                # rename(2) replaces an empty directory only: ENOTEMPTY if one appeared
+            os.rename(tmp, out)
+        except OSError as exc:
+            raise OutError(f"--out {out}: changed during the run; left alone; {kept}") from exc
+        return
     old = None
     if force and (out.exists() or out.is_symlink()):
         if not _is_written_by_us(out):

@@ -5,6 +5,7 @@ The run itself is replaced by a stub (`cli._run`) where only the output handling
 
 import json
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -156,3 +157,59 @@ def test_failed_run_removes_the_parents_it_created(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         cli.main(["--config", str(SMOKE), "--out", str(tmp_path / "a" / "b" / "out"), "--quiet"])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_empty_dir_given_as_out_is_filled(tmp_path, capsys, stubbed):
+    out = tmp_path / "out"
+    out.mkdir()                     # mkdir out; alssa-tune --out out
+    assert cli.main(["--config", str(SMOKE), "--out", str(out), "--quiet"]) == 0
+    assert (out / "result.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]     # no partial folder left
+
+
+@pytest.mark.parametrize("change", ["file-inside", "replaced"])
+def test_an_empty_out_that_changes_during_the_run_is_left_alone(tmp_path, capsys, monkeypatch, change):
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def racing(cfg, tmp, quiet, stop=None, **options):
+        if change == "file-inside":
+            (out / "thesis.tex").write_text("years of work")
+        else:                       # another empty directory of the same name
+            out.rmdir()
+            time.sleep(0.02)        # file times tick coarsely (a jiffy): a later directory
+            out.mkdir()
+            (tmp_path / "marker").write_text(str(os.stat(out).st_ino))
+        return _stub_run(cfg, tmp, quiet)
+
+    monkeypatch.setattr(cli, "_run", racing)
+    assert cli.main(["--config", str(SMOKE), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "changed during the run" in err[0] and "left alone" in err[0]
+    if change == "file-inside":
+        assert [p.name for p in out.iterdir()] == ["thesis.tex"]
+        assert (out / "thesis.tex").read_text() == "years of work"
+    else:
+        assert str(os.stat(out).st_ino) == (tmp_path / "marker").read_text() and not any(out.iterdir())
+    kept = [p for p in tmp_path.iterdir() if p.name.startswith(".out.partial")]
+    assert len(kept) == 1 and (kept[0] / "result.json").is_file()   # the run's files are kept
+
+
+def test_finish_out_never_replaces_a_filled_empty_dir_even_after_the_identity_check(tmp_path, monkeypatch):
+    """The identity check and rename(2) are not one step: rename itself refuses a non-empty DIR."""
+    out, tmp = tmp_path / "out", tmp_path / "tmp"
+    out.mkdir()
+    tmp.mkdir()
+    (tmp / "result.json").write_text("{}")
+    empty = cli._empty_dir_id(out)
+    real = cli._empty_dir_id
+
+    def late_writer(path):
+        ident = real(path)
+        (out / "thesis.tex").write_text("years of work")     # lands between check and rename
+        return ident
+
+    monkeypatch.setattr(cli, "_empty_dir_id", late_writer)
+    with pytest.raises(cli.OutError, match="changed during the run"):
+        cli.finish_out(tmp, out, False, empty)
+    assert (out / "thesis.tex").read_text() == "years of work" and (tmp / "result.json").is_file()
