@@ -96,6 +96,19 @@ def set_xla_flags() -> bool:
     return True
 
 
+def cpu_name() -> str:
+    """The host CPU's model name from /proc/cpuinfo (e.g. "AMD EPYC ..."), or "" where unknown;
+    written into every record so that a timing names the CPU that gave it."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return ""
+
+
 _BUILDING_FOR: contextvars.ContextVar[str | None] = contextvars.ContextVar("alssa_jax_building_for",
                                                                           default=None)
 

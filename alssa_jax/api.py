@@ -1,8 +1,8 @@
 """The small public API: `simulate` and `evaluate` on a config file or Config.
 
 Every argument is checked here, at the boundary: a wrong controller name, a gain name that is
-missing, unknown or misspelled, or a gain array of the wrong shape raises one ValueError (or a
-TypeError for a wrong type) that names what is allowed, before anything is compiled.
+missing, unknown or misspelled, a gain array of the wrong shape or a gain that is NaN or infinite
+raises one ValueError (or a TypeError for a wrong type) that names what is allowed, before anything is compiled.
 """
 
 from __future__ import annotations
@@ -60,6 +60,8 @@ def _numeric(value, what: str, where: str) -> np.ndarray:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise TypeError(f"{where}: {what} must be real numbers, got {value!r}") from None
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{where}: {what} must be finite, got {arr.tolist()!r}")
     return arr
 
 

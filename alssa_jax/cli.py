@@ -39,6 +39,8 @@ import threading
 import time
 from pathlib import Path
 
+from ._platform import cpu_name
+
 EXIT_CONFIG = 2
 EXIT_NO_FINITE = 3
 EXIT_INTERRUPTED = 130            # 128 + SIGINT; SIGTERM gives 143
@@ -566,6 +568,7 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
         "wall_seconds": wall,
         "device": getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])),
         "platform": jax.default_backend(), "num_devices": cfg.search.devices or jax.device_count(),
+        "host_cpu": cpu_name(), "cpu_count": os.cpu_count(),
         "versions": _versions(),
         "population": cfg.search.population, "iterations": cfg.search.iterations,
         "horizon": cfg.sim.horizon, "dt": cfg.sim.dt, "precision": cfg.sim.precision,

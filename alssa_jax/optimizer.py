@@ -195,7 +195,22 @@ def flat_bounds(lower, upper):
     hi, _ = ravel_pytree(upper)
     if lo.shape != hi.shape:
         raise ValueError(f"lower/upper structures differ: {lo.shape} vs {hi.shape}")
+    if not isinstance(lo, jax.core.Tracer) and not isinstance(hi, jax.core.Tracer):
+        lo_np, hi_np = np.asarray(lo), np.asarray(hi)      # concrete: checked on the host
+        if not (np.all(np.isfinite(lo_np)) and np.all(np.isfinite(hi_np)) and np.all(lo_np < hi_np)):
+            raise ValueError(f"lower/upper: need finite bounds with lower < upper element-wise, "
+                             f"got {lo_np.tolist()} and {hi_np.tolist()}")
     return lo, hi, unravel
+
+
+def _check_strategy_and_key(strategy, key, where: str) -> None:
+    """TypeError for a strategy that is not a Strategy, or a key that is not a PRNG key."""
+    if not isinstance(strategy, Strategy):
+        raise TypeError(f"{where}: strategy must be a Strategy (e.g. alssa_jax.ALSSA or "
+                        f"alssa_jax.get_strategy(name)), got {type(strategy).__name__}")
+    if key is not None and not hasattr(key, "shape"):
+        raise TypeError(f"{where}: key must be a PRNG key such as jax.random.PRNGKey(seed), "
+                        f"got {type(key).__name__}")
 
 
 # --------------------------------------------------------------------------
@@ -503,6 +518,7 @@ def minimize(
     Jit with ``jax.jit(minimize, static_argnames=("objective", "strategy",
     "progress", "progress_every", "stop"))`` or use :func:`make_minimize`.
     """
+    _check_strategy_and_key(strategy, key, "minimize")
     if params is None:
         params = strategy.default_params
     lo, hi, unravel = flat_bounds(lower, upper)
@@ -553,6 +569,7 @@ def make_minimize(
     jitted once: new seeds, bounds values or float hyperparameters reuse the
     compiled loop; only a new N, T, D or bounds structure recompiles.
     ``jax.vmap(run)`` over keys is the batched search (:mod:`alssa_jax.search`)."""
+    _check_strategy_and_key(strategy, None, "make_minimize")
 
     def run(key, lower, upper, params=None):
         return minimize(

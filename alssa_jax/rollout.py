@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import os
 from typing import Any
 
 import jax
@@ -30,7 +31,7 @@ from .closed_loop import (MetricSums, accumulate, finish, rollout_metrics,  # no
                           rollout_trajectory, zero_sums)
 from . import auto
 from .cache import enable_compilation_cache
-from .config import Config, to_toml
+from .config import Config, load_config, to_toml
 from .controllers import CONTROLLERS, default_gains, make_controller
 from .plant import make_plant
 from .registry import EXECUTORS
@@ -80,6 +81,9 @@ class Engine:
     """
 
     def __init__(self, cfg: Config):
+        if not isinstance(cfg, Config):
+            raise TypeError(f"Engine: cfg must be a Config (alssa_jax.load_config(path)), "
+                            f"got {type(cfg).__name__}")
         enable_compilation_cache()             # before the first compile (cache.py)
         cfg, self.resolution = auto.resolve(cfg)    # "auto" of [sim] fixed once, here (auto.py)
         self.cfg = cfg
@@ -109,9 +113,17 @@ class Engine:
         with self.precision():
             return default_scenario(self.cfg)
 
+    def controller(self, name: str):
+        """The Controller called `name`; ValueError listing the allowed names."""
+        try:
+            return self.controllers[name]
+        except (KeyError, TypeError):
+            raise ValueError(f"unknown controller {name!r}; allowed: "
+                             f"{', '.join(self.controllers)}") from None
+
     def gains(self, name: str, params=None):
         """Gains pytree for controller `name`: from a dict, a (..., D) vector, or the config default."""
-        ctrl = self.controllers[name]
+        ctrl = self.controller(name)
         if params is None:
             params = default_gains(name, self.cfg)
         with self.precision():
@@ -131,7 +143,7 @@ class Engine:
             if not self.takes_fixed_scenario:
                 raise ValueError(f"executor {self.cfg.sim.executor!r} takes no fixed_scenario")
             extra["fixed_scenario"] = fixed_scenario
-        return self.executor.make_metrics_fn(self.plant, self.controllers[name], self.task,
+        return self.executor.make_metrics_fn(self.plant, self.controller(name), self.task,
                                              self.cfg, mesh=current_mesh(), **extra)
 
     @property
@@ -150,6 +162,7 @@ class Engine:
 
     def _jit(self, kind: str, name: str):
         mesh = current_mesh()
+        self.controller(name)                    # a clear error for an unknown name
         key = (kind, name, None if mesh is None else tuple(d.id for d in mesh.devices.flat))
         if key not in self._jitted:
             if kind == "metrics":
@@ -199,9 +212,15 @@ def engine_key(cfg: Config) -> str:
                      if not line.startswith("# resolved alssa_jax config"))
 
 
-def get_engine(cfg: Config) -> Engine:
-    """The cached Engine for cfg (same resolved content -> same compiled functions; a config
-    with "auto" and the explicit config it resolves to share one)."""
+def get_engine(cfg: Config | str | os.PathLike) -> Engine:
+    """The cached Engine for cfg, a Config or the path of a TOML file (same resolved content ->
+    same compiled functions; a config with "auto" and the explicit config it resolves to share
+    one)."""
+    if isinstance(cfg, (str, os.PathLike)):
+        cfg = load_config(cfg)
+    if not isinstance(cfg, Config):
+        raise TypeError(f"get_engine: cfg must be a Config or the path of a TOML file, "
+                        f"got {type(cfg).__name__}")
     cfg, _ = auto.resolve(cfg)
     key = engine_key(cfg)
     if key not in _ENGINES:

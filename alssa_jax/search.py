@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import optimizer as opt
-from .config import Config
+from .config import MAX_RUNS, MAX_SEED, Config
 from .registry import OPTIMIZER_NAMES
 from .rollout import Engine
 from .objective import fitness_fn, max_torque_of, scenario_metrics, search_bounds, search_objective
@@ -214,6 +214,18 @@ def compiled_search(engine: Engine, controller: str, optimizer: str, runs: int):
     return engine.cache[key]
 
 
+def _check_runs_and_seed(runs, seed) -> None:
+    """run_search's runs in [1, MAX_RUNS] and seed in [0, MAX_SEED - runs + 1], both integers."""
+    for what, value in (("runs", runs), ("seed", seed)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise TypeError(f"run_search: {what} must be an integer, got {value!r}")
+    if not 1 <= runs <= MAX_RUNS:
+        raise ValueError(f"run_search: runs must be in [1, {MAX_RUNS}], got {runs}")
+    if not 0 <= seed <= MAX_SEED - runs + 1:
+        raise ValueError(f"run_search: seed must be in [0, {MAX_SEED - runs + 1}] (seeds seed .. "
+                         f"seed + runs - 1 must be <= {MAX_SEED}), got {seed}")
+
+
 def run_search(engine: Engine, controller: str | None = None, optimizer: str | None = None, *,
                seed: int | None = None, runs: int | None = None, quiet: bool = False,
                label: str = "", lower=None, upper=None,
@@ -229,16 +241,23 @@ def run_search(engine: Engine, controller: str | None = None, optimizer: str | N
     The first call for a (controller, optimizer, runs) compiles; later calls with other seeds
     reuse the executable (compile_seconds is then 0).
     """
+    if not isinstance(engine, Engine):
+        raise TypeError(f"run_search: engine must be an Engine (alssa_jax.get_engine(config)), "
+                        f"got {type(engine).__name__}")
     cfg = engine.cfg
     controller = controller or cfg.search.controller
     optimizer = optimizer or cfg.search.optimizer
-    if controller not in engine.controllers:
+    if not isinstance(controller, str) or controller not in engine.controllers:
         raise ValueError(f"run_search: unknown controller {controller!r}; allowed: "
                          f"{', '.join(engine.controllers)}")
-    params = strategy_params(cfg, optimizer)
+    if not isinstance(optimizer, str) or optimizer not in OPTIMIZER_NAMES:
+        raise ValueError(f"run_search: unknown optimizer {optimizer!r}; allowed: "
+                         f"{', '.join(OPTIMIZER_NAMES)}")
     opt.get_strategy(optimizer)              # a missing optional library: a clear ValueError
     seed = cfg.search.seed if seed is None else seed
     runs = cfg.search.runs if runs is None else runs
+    _check_runs_and_seed(runs, seed)
+    params = strategy_params(cfg, optimizer)
     engine.activate()
     lower, upper = search_bounds(engine, controller, lower, upper)
     log_space = cfg.search.log_space

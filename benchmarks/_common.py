@@ -16,12 +16,15 @@ def environment() -> dict:
     import jax
     import mujoco
 
+    from alssa_jax._platform import cpu_name
+
     dev = jax.devices()[0]
     return {
         "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
         "num_devices": jax.device_count(),
         "host": platform.node(),
         "cpu_count": os.cpu_count(),
+        "host_cpu": cpu_name(),
         "python": sys.version.split()[0],
         "jax": jax.__version__,
         "mujoco": mujoco.__version__,

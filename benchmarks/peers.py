@@ -30,9 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 import time
-from pathlib import Path
 
 import alssa_jax  # noqa: E402,F401  (XLA flags before JAX starts)
 import jax  # noqa: E402
@@ -69,17 +67,6 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
         fn()
         times.append((time.perf_counter() - t0, time.process_time() - c0))
     return sorted(times)[len(times) // 2]
-
-
-def _cpu_name() -> str:
-    """The host CPU's model name (the C peer and the numpy loops run there), or ''."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return ""
 
 
 def _rel(j, j_ref) -> float:
@@ -170,7 +157,7 @@ def main(argv=None) -> int:
         for r in rows:
             if base and "arm_steps_per_s" in r:
                 r["vs_c_peer"] = r["arm_steps_per_s"] / base["arm_steps_per_s"]
-        record = {"env": {**environment(), "host_cpu": _cpu_name(), "load_avg_start": load_start,
+        record = {"env": {**environment(), "load_avg_start": load_start,
                           "load_avg_end": os.getloadavg()},
                   "horizon_s": args.horizon, "controller": args.controller, "batch": args.batch,
                   "c_peer_baseline": base["method"] if base else None, **extra, "rows": rows}

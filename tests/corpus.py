@@ -310,6 +310,12 @@ def _resolve_out(probe: Probe, sandbox: Path) -> Probe:
     return Probe(**{**probe.__dict__, "args": args})
 
 
+def _key():
+    import jax
+
+    return jax.random.PRNGKey(0)
+
+
 def api_probes() -> list[Probe]:
     import numpy as np
 
@@ -347,6 +353,35 @@ def api_probes() -> list[Probe]:
         ("simulate vector (5,)", lambda: aj.simulate(cfg, "alssa_rbftsm", np.ones(5)), V, "(6,)"),
         ("simulate gain array", lambda: aj.simulate(cfg, "alssa_rbftsm", {**good, "alpha": [1, 2]}), V, "'alpha'"),
         ("simulate string gain", lambda: aj.simulate(cfg, "alssa_rbftsm", {**good, "alpha": "x"}), TypeError, "'alpha'"),
+        ("simulate NaN gain", lambda: aj.simulate(cfg, "alssa_rbftsm", {**good, "k4": float("nan")}),
+         V, "'k4' must be finite"),
+        ("evaluate inf gain", lambda: aj.evaluate(cfg, "alssa_rbftsm", [[1, 2, 3, 4, 5, float("inf")]]),
+         V, "must be finite"),
+        ("get_engine(3)", lambda: aj.get_engine(3), TypeError, "Config or the path"),
+        ("get_engine(missing file)", lambda: aj.get_engine("nope.toml"), ConfigError, "not found"),
+        ("Engine(3)", lambda: aj.Engine(3), TypeError, "Config"),
+        ("engine.evaluate unknown controller", lambda: aj.get_engine(cfg).evaluate("pid", np.ones((1, 6))),
+         V, "allowed: alssa_rbftsm"),
+        ("engine.trajectory unknown controller", lambda: aj.get_engine(cfg).trajectory("pid"), V, "allowed"),
+        ("run_search(Config)", lambda: aj.run_search(cfg), TypeError, "get_engine"),
+        ("run_search unknown optimizer", lambda: aj.run_search(aj.get_engine(cfg), optimizer="nope"),
+         V, "allowed: alssa"),
+        ("run_search optimizer 3", lambda: aj.run_search(aj.get_engine(cfg), optimizer=3), V, "allowed"),
+        ("run_search runs 0", lambda: aj.run_search(aj.get_engine(cfg), runs=0), V, "runs must be in"),
+        ("run_search seed -1", lambda: aj.run_search(aj.get_engine(cfg), seed=-1), V, "seed must be in"),
+        ("run_search seed 1.5", lambda: aj.run_search(aj.get_engine(cfg), seed=1.5), TypeError, "integer"),
+        ("run_search seed at the top", lambda: aj.run_search(aj.get_engine(cfg), seed=2**31 - 1, runs=2),
+         V, "seed + runs - 1"),
+        ("minimize strategy 'alssa'", lambda: aj.minimize(lambda x: x.sum(-1), "alssa", _key(), np.zeros(2),
+                                                          np.ones(2)), TypeError, "get_strategy"),
+        ("minimize key 0", lambda: aj.minimize(lambda x: x.sum(-1), aj.ALSSA, 0, np.zeros(2), np.ones(2)),
+         TypeError, "PRNGKey"),
+        ("minimize lower > upper", lambda: aj.minimize(lambda x: x.sum(-1), aj.ALSSA, _key(), np.ones(2),
+                                                       np.zeros(2)), V, "lower < upper"),
+        ("minimize infinite bound", lambda: aj.minimize(lambda x: x.sum(-1), aj.ALSSA, _key(), np.zeros(2),
+                                                        np.full(2, np.inf)), V, "finite"),
+        ("make_minimize strategy None", lambda: aj.make_minimize(lambda x: x.sum(-1), None), TypeError,
+         "Strategy"),
         ("load_config(None)", lambda: aj.load_config(None), TypeError, "path"),
         ("load_config(3)", lambda: aj.load_config(3), TypeError, "path"),
         ("load_config overrides='a=b'", lambda: aj.load_config(SMOKE, "a=b"), TypeError, "overrides"),

@@ -171,6 +171,7 @@ def test_result_json_is_strict_and_names_the_winning_seed(tmp_path, monkeypatch,
     result = json.loads((out / "result.json").read_text(), parse_constant=refuse)
     assert result["best_run"] == 1 and result["seed"] == 8 == result["runs"][1]["seed"]
     assert result["runs"][0]["best_objective"] is None          # +inf is written as null
+    assert isinstance(result["host_cpu"], str) and result["cpu_count"] >= 1   # the record names its CPU
     assert "(seed 8, best of seeds 7..8" in capsys.readouterr().out
     tables = (out / "tables.md").read_text()
     assert "t >= 0.025 s (the second half)" in tables
