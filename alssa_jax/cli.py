@@ -44,7 +44,7 @@ from ._platform import cpu_name
 EXIT_CONFIG = 2
 EXIT_NO_FINITE = 3
 EXIT_INTERRUPTED = 130            # 128 + SIGINT; SIGTERM gives 143
-STOP_GRACE_S = 0.8                # after the first signal, how long the run may take to stop itself
+STOP_GRACE_S = 0.6                # after the first signal, how long the run may take to stop itself
 
 # Search arm-steps per second measured on a 2-core CPU, by (backend, executor, precision), for
 # the first output line's estimate only (peers.py). Native: the paper protocol's search, 1.5e8
@@ -178,6 +178,22 @@ def main(argv: list[str] | None = None) -> int:
             _restore_handlers({sig: signal.SIG_IGN for sig in previous})
         else:
             _restore_handlers(previous)
+
+
+def console() -> None:
+    """The `alssa-tune` command: main(), then the exit handlers (atexit: JAX's clean-up, the C
+    builds' and matplotlib's), then the process ends without the interpreter's teardown of the
+    run's objects, modules and XLA's threads (0.3-0.45 s of every run on a 2-core CPU, and of the
+    time from Ctrl-C to exit). Everything is written, renamed into place and closed by then; an
+    exception or argparse's SystemExit propagates as usual."""
+    import atexit
+
+    code = main()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):      # a closed pipe (alssa-tune | head)
+            stream.flush()
+    os._exit(code)
 
 
 def _interrupted(state: _RunState) -> int:
@@ -783,4 +799,4 @@ def _pareto(engine, controller: str, result) -> dict:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    console()
