@@ -197,8 +197,11 @@ def compiled_search(engine: Engine, controller: str, optimizer: str, runs: int):
         cfg = engine.cfg
         # A second engine's evosax search on the algorithm object cached by the first failed
         # ("compiled for 9 inputs but called with 4"): a fresh object for each compiled search.
-        from .evosax_strategies import _algorithm
-        _algorithm.cache_clear()
+        # Only where evosax is loaded already (get_strategy loads it for its strategies):
+        # importing it costs 0.56 s that an ALSSA search does not need.
+        evosax_adapter = sys.modules.get(f"{__package__}.evosax_strategies")
+        if evosax_adapter is not None:
+            evosax_adapter._algorithm.cache_clear()
         relay = _Relay()
         search = make_search(engine, controller, optimizer, relay, cfg.search.progress_every,
                              stop=relay)

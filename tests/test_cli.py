@@ -163,13 +163,18 @@ def test_overlapped_compile_gives_the_same_result(tmp_path, monkeypatch):
         assert results["0"]["metrics"] == results[flag]["metrics"]
 
 
-def test_alssa_tune_does_not_load_glfw(tmp_path):
+def test_alssa_tune_does_not_load_glfw_evosax_or_scipy(tmp_path):
     """MuJoCo's GL layer stays off (MUJOCO_GL=disable unless set): no glfw import, whose version
-    check subprocess printed a BrokenPipeError traceback when a Ctrl-C ended alssa-tune first."""
+    check subprocess printed a BrokenPipeError traceback when a Ctrl-C ended alssa-tune first.
+    An ALSSA run imports neither evosax (0.56 s) nor scipy.stats (1.5 s): their strategies and
+    rank_sum load them."""
     code = ("import sys; from alssa_jax.cli import main; "
             f"rc = main(['--config', {str(SMOKE)!r}, '--out', {str(tmp_path / 'run')!r}, '--quiet', "
             "'--set', 'search.iterations=1', '--set', 'sim.horizon=0.05', '--set', 'report.figures=false']); "
-            "assert rc == 0 and 'mujoco' in sys.modules and 'glfw' not in sys.modules, rc; print('ok')")
+            "loaded = lambda p: any(m == p or m.startswith(p + '.') for m in sys.modules); "
+            "assert rc == 0 and loaded('mujoco') and not loaded('glfw'), rc; "
+            "assert not loaded('evosax') and not loaded('scipy.stats'), 'evosax/scipy.stats loaded'; "
+            "print('ok')")
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env={**env, "PYTHONPATH": str(ROOT)}, timeout=300)
