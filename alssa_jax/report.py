@@ -138,31 +138,44 @@ def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None,
                   stop=None) -> list[str]:
     """Figures 2-6 (6 joints each) and convergence.png into out; returns the file names.
 
+    The five joint figures share one 3 x 2 grid whose lines, labels and limits are replaced
+    before each is saved (building the axes and ticks anew cost 0.7-0.9 s of the five's 2.5 s).
     stop: a threading.Event; once set no further figure is started (the caller checks it).
     """
     written = []
+    ref = next(iter(trajs.values()))
+    fig = _figure(figsize=(11, 8.5))
+    axes = fig.subplots(3, 2, sharex=True)
+    reference, lines = [], {}
+    for j, ax in enumerate(axes.flat):
+        reference.append(ax.plot([], [], "k--", lw=1.2, label="reference")[0])
+        for name, tr in trajs.items():
+            lines[name, j] = ax.plot(tr.t, tr.q[:, j], lw=0.9, label=label(name))[0]
+        ax.set_title(f"({'abcdef'[j]}) Joint {j + 1}", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    # fixed margins for this fixed 3 x 2 grid: tight_layout measured every label by drawing
+    # the figure once more (1.1 s of the five figures' 3.0 s for a 0.5 s horizon)
+    fig.subplots_adjust(left=0.075, right=0.985, bottom=0.065, top=0.92, hspace=0.28, wspace=0.22)
+    suptitle = fig.suptitle("")
     for fname, (title, key, ylabel) in FIGURES.items():
         if stop is not None and stop.is_set():
             return written
-        fig = _figure(figsize=(11, 8.5))
-        axes = fig.subplots(3, 2, sharex=True)
+        with_reference = key in ("q", "qvel")
         for j, ax in enumerate(axes.flat):
-            if key in ("q", "qvel"):
-                ref = next(iter(trajs.values()))
-                ax.plot(ref.t, ref.q_ref[:, j] if key == "q" else ref.qvel_ref[:, j], "k--", lw=1.2,
-                        label="reference")
+            if with_reference:
+                reference[j].set_data(ref.t, ref.q_ref[:, j] if key == "q" else ref.qvel_ref[:, j])
+            else:
+                reference[j].set_data([], [])
             for name, tr in trajs.items():
-                ax.plot(tr.t, _series(tr, key)[:, j], lw=0.9, label=label(name))
-            ax.set_title(f"({'abcdef'[j]}) Joint {j + 1}", fontsize=9)
+                lines[name, j].set_ydata(_series(tr, key)[:, j])
             ax.set_ylabel(ylabel, fontsize=8)
-            ax.grid(alpha=0.3)
-        for ax in axes[-1]:
-            ax.set_xlabel("t (s)")
-        axes[0, 0].legend(fontsize=7)
-        fig.suptitle(title)
-        # fixed margins for this fixed 3 x 2 grid: tight_layout measured every label by drawing
-        # the figure once more (1.1 s of the five figures' 3.0 s for a 0.5 s horizon)
-        fig.subplots_adjust(left=0.075, right=0.985, bottom=0.065, top=0.92, hspace=0.28, wspace=0.22)
+            ax.relim()
+            ax.autoscale_view()
+        handles = ([reference[0]] if with_reference else []) + [lines[n, 0] for n in trajs]
+        axes[0, 0].legend(handles=handles, fontsize=7)
+        suptitle.set_text(title)
         fig.savefig(out / fname, dpi=110)
         written.append(fname)
     if history_best is not None and not (stop is not None and stop.is_set()):
