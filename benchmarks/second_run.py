@@ -8,12 +8,17 @@ persistent cache empty), run 2 reuses what run 1 stored. Wall = process start to
 are written just before). The search/evaluation split comes from each run's result.json.
 `--scan CONFIGS` adds, for those configs, the chain scan path (sim.executor = scan: what a host without a C compiler gets,
 float32 search) whose float64 evaluation trajectories JAX's persistent cache can store.
-Writes benchmarks/results/second-run-<platform>.json.
+`--baseline REV` runs the code of git revision REV too (a temporary worktree, the same venv), each
+config right before this code's, so that both meet the same machine (the CPU's speed drifts by
+10-15 % over hours on a shared host).
+Writes benchmarks/results/second-run-<platform>.json (with --baseline: second-run-ab-<platform>.json).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import itertools
 import json
 import os
 import subprocess
@@ -27,16 +32,22 @@ from _common import environment, shown, table, write_record
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def one_run(config: Path, sets: list[str], cache: Path, out: Path) -> dict:
-    env = {**os.environ, "ALSSA_JAX_CACHE": str(cache), "PYTHONPATH": str(ROOT)}
+def one_run(config: Path, sets: list[str], cache: Path, out: Path, code: Path = ROOT) -> dict:
+    env = {**os.environ, "ALSSA_JAX_CACHE": str(cache), "PYTHONPATH": str(code)}
     cmd = [sys.executable, "-m", "alssa_jax.cli", "--config", str(config), "--out", str(out),
            "--quiet", *(x for s in sets for x in ("--set", s))]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    # run from the output's folder: `python -m` puts the working directory first on sys.path,
+    # which would shadow PYTHONPATH's code with a checkout there
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=out.parent)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr[-2000:]}")
     result = json.loads((out / "result.json").read_text())
+    imported = subprocess.run([sys.executable, "-c", "import alssa_jax; print(alssa_jax.__file__)"],
+                              env=env, capture_output=True, text=True, cwd=out.parent).stdout
+    if Path(imported.strip()).resolve().parent.parent != code.resolve():
+        raise SystemExit(f"second_run.py: the run imported {imported.strip()}, not the code in {code}")
     return {"process_wall_s": wall,
             "search_compile_s": sum(result["compile_seconds"].values()),
             "search_run_s": sum(result["run_seconds"].values()),
@@ -50,35 +61,71 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", default="smoke,paper")
     ap.add_argument("--paper-horizon", type=float, default=0.5, help="s (the paper's is 10)")
     ap.add_argument("--scan", default="", help="configs to run on the chain scan path too")
+    ap.add_argument("--baseline", default=None, metavar="REV",
+                    help="also run the code of git revision REV (a temporary worktree), each config "
+                         "right before this code's, so that both meet the same machine")
     args = ap.parse_args(argv)
     scan_configs = [c for c in args.scan.split(",") if c]
+    with contextlib.ExitStack() as stack:
+        codes = {"this": (ROOT, _head())}
+        if args.baseline:
+            codes = {"baseline": stack.enter_context(_worktree(args.baseline)), **codes}
+        rows = _measure(args, scan_configs, codes)
+    record = {"env": environment(), "paper_horizon_s": args.paper_horizon,
+              "code": {k: rev for k, (_, rev) in codes.items()}, "rows": rows}
+    path = write_record("second-run" + ("-ab" if args.baseline else ""), record)
+    print(table(rows, ["config", "code", "path", "run", "backend", "executor", "precision",
+                       "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s"]))
+    print(f"wrote {shown(path)}")
+    return 0
+
+
+def _head() -> str:
+    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                          text=True).stdout.strip() or "unknown"
+
+
+@contextlib.contextmanager
+def _worktree(rev: str):
+    """(path, short hash) of a temporary git worktree of rev, removed afterwards."""
+    short = subprocess.run(["git", "rev-parse", "--short", rev], cwd=ROOT, capture_output=True,
+                           text=True)
+    if short.returncode != 0:
+        raise SystemExit(f"second_run.py: --baseline {rev}: not a git revision here")
+    with tempfile.TemporaryDirectory(prefix="alssa-baseline-") as tmp:
+        path = Path(tmp) / "code"
+        subprocess.run(["git", "worktree", "add", "-q", "--detach", str(path), rev], cwd=ROOT,
+                       check=True)
+        try:
+            yield path, short.stdout.strip()
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(path)], cwd=ROOT)
+
+
+def _measure(args, scan_configs: list[str], codes: dict) -> list[dict]:
     rows = []
     for name in args.configs.split(","):
         sets = [f"sim.horizon={args.paper_horizon}"] if name == "paper" else []
         paths = {"auto": []} | ({"scan": ["sim.executor=scan"]} if name in scan_configs else {})
-        for path, extra in paths.items():
+        for (path, extra), (code, (where, rev)) in itertools.product(paths.items(), codes.items()):
             with tempfile.TemporaryDirectory() as tmp:
                 runs = [one_run(ROOT / "configs" / f"{name}.toml", sets + extra, Path(tmp) / "cache",
-                                Path(tmp) / f"out{k}") for k in (1, 2)]
+                                Path(tmp) / f"out{k}", where) for k in (1, 2)]
             first, second = runs
             if first["best_objective"] != second["best_objective"]:
                 raise SystemExit(f"{name} {path}: run 2 found J = {second['best_objective']!r}, "
                                  f"run 1 {first['best_objective']!r}")
             for k, r in enumerate(runs, 1):
-                rows.append({"config": name, "overrides": sets + extra, "path": path, "run": k,
+                rows.append({"config": name, "code": code, "revision": rev,
+                             "overrides": sets + extra, "path": path, "run": k,
                              "backend": r["resolved"]["backend"], "executor": r["resolved"]["executor"],
                              "precision": r["resolved"]["precision"], **{key: r[key] for key in (
                                  "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s",
                                  "best_objective", "evaluation", "first_line")}})
             rows[-1]["second_vs_first"] = second["process_wall_s"] / first["process_wall_s"]
-            print(table(rows[-2:], ["config", "path", "run", "process_wall_s", "search_compile_s",
-                                    "search_run_s", "evaluation_s"]), flush=True)
-    record = {"env": environment(), "paper_horizon_s": args.paper_horizon, "rows": rows}
-    path = write_record("second-run", record)
-    print(table(rows, ["config", "path", "run", "backend", "executor", "precision", "process_wall_s",
-                       "search_compile_s", "search_run_s", "evaluation_s"]))
-    print(f"wrote {shown(path)}")
-    return 0
+            print(table(rows[-2:], ["config", "code", "path", "run", "process_wall_s",
+                                    "search_compile_s", "search_run_s", "evaluation_s"]), flush=True)
+    return rows
 
 
 if __name__ == "__main__":
