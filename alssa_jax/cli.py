@@ -126,9 +126,12 @@ class _RunState:
                   message: bytes = b"\nalssa-tune: interrupted; stopped at once, nothing was written\n") -> None:
         if self.tmp is not None:
             _clean(self.tmp, self.created)
-        native = sys.modules.get("alssa_jax.native_rollout")
-        if native is not None:       # os._exit skips atexit: stop the C builds in flight here
-            native.stop_builds()
+        # os._exit skips atexit: stop the C builds in flight here. The module may be half
+        # imported (a signal during its import): then nothing of it has started a build.
+        stop_builds = getattr(sys.modules.get("alssa_jax.native_rollout"), "stop_builds", None)
+        if stop_builds is not None:
+            with contextlib.suppress(Exception):
+                stop_builds()
         os.write(2, message)
         os._exit(code)
 
