@@ -132,7 +132,8 @@ class _RunState:
         if stop_builds is not None:
             with contextlib.suppress(Exception):
                 stop_builds()
-        os.write(2, message)
+        with contextlib.suppress(OSError):          # stderr may be a closed pipe
+            os.write(2, message)
         os._exit(code)
 
 
@@ -164,6 +165,41 @@ def _estimate_line(cfg, config_path: str) -> str:
             f"(estimate, plus compilation)")
 
 
+class _PipeSafe:
+    """sys.stdout / sys.stderr during a run: a reader that went away (alssa-tune ... | head -1)
+    ends the printing, not the run, which still writes DIR. The first BrokenPipeError points the
+    stream's file descriptor at /dev/null (so nothing fails at exit either)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self._gone = False
+
+    def write(self, text):
+        if not self._gone:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._drop()
+        return len(text)
+
+    def flush(self):
+        if not self._gone:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._drop()
+
+    def _drop(self):
+        self._gone = True
+        with contextlib.suppress(Exception):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, self._stream.fileno())
+            os.close(devnull)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main(argv: list[str] | None = None) -> int:
     # alssa-tune renders nothing with MuJoCo: without this, `import mujoco` loads glfw, whose
     # import runs a Python subprocess (a library version check) that costs 0.3 s and, when a
@@ -171,10 +207,13 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "disable")
     args = _parser().parse_args(argv)
     state = _RunState()
+    streams = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = _PipeSafe(sys.stdout), _PipeSafe(sys.stderr)
     previous = _install_handlers(state)     # from here on a signal only sets state.stop
     try:
         return _main(args, state)
     finally:
+        sys.stdout, sys.stderr = streams
         if state.stop.is_set() and previous:
             # interrupted and cleaned up: the process is about to exit; a late second signal must
             # not kill it during interpreter shutdown (which resets Python handlers, not SIG_IGN)

@@ -163,22 +163,26 @@ def test_overlapped_compile_gives_the_same_result(tmp_path, monkeypatch):
         assert results["0"]["metrics"] == results[flag]["metrics"]
 
 
-def test_alssa_tune_does_not_load_glfw_evosax_or_scipy(tmp_path):
+def test_alssa_tune_does_not_load_glfw_evosax_or_scipy_and_outlives_a_closed_stdout(tmp_path):
     """MuJoCo's GL layer stays off (MUJOCO_GL=disable unless set): no glfw import, whose version
     check subprocess printed a BrokenPipeError traceback when a Ctrl-C ended alssa-tune first.
     An ALSSA run imports neither evosax (0.56 s) nor scipy.stats (1.5 s): their strategies and
-    rank_sum load them."""
+    rank_sum load them. Its stdout is a pipe whose reader is gone (alssa-tune | head -1): the run
+    still writes DIR, exits 0, and prints no traceback."""
     code = ("import sys; from alssa_jax.cli import main; "
             f"rc = main(['--config', {str(SMOKE)!r}, '--out', {str(tmp_path / 'run')!r}, '--quiet', "
             "'--set', 'search.iterations=1', '--set', 'sim.horizon=0.05', '--set', 'report.figures=false']); "
             "loaded = lambda p: any(m == p or m.startswith(p + '.') for m in sys.modules); "
             "assert rc == 0 and loaded('mujoco') and not loaded('glfw'), rc; "
             "assert not loaded('evosax') and not loaded('scipy.stats'), 'evosax/scipy.stats loaded'; "
-            "print('ok')")
+            f"open({str(tmp_path / 'ok')!r}, 'w').write('ok')")
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          env={**env, "PYTHONPATH": str(ROOT)}, timeout=300)
-    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**env, "PYTHONPATH": str(ROOT)})
+    proc.stdout.close()                      # the reader is gone before the first line
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0 and (tmp_path / "ok").read_text() == "ok", err[-2000:]
+    assert "Traceback" not in err and (tmp_path / "run" / "result.json").is_file()
 
 
 def test_import_alssa_jax_does_not_import_jax():
