@@ -437,8 +437,10 @@ class SearchConfig:
         _coerce_fields("search", self)
         _one_of("search.controller", self.controller, CONTROLLER_NAMES)
         _one_of("search.optimizer", self.optimizer, OPTIMIZER_NAMES)
-        for n in self.optimizers:
+        for k, n in enumerate(self.optimizers):
             _one_of("search.optimizers", n, OPTIMIZER_NAMES)
+            if n in self.optimizers[:k]:
+                raise ConfigError(f"search.optimizers: {n!r} is listed twice; give each optimiser once")
         _int_range("search.population", self.population, 1, MAX_POPULATION)
         _int_range("search.iterations", self.iterations, 1, MAX_ITERATIONS)
         _int_range("search.runs", self.runs, 1, MAX_RUNS)

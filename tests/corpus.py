@@ -199,7 +199,8 @@ def cli_probes() -> list[Probe]:
     p += [_setting(k, v) for k in FLOAT_KEYS for v in BAD_FLOATS]
     p += [_setting(k, v) for k in STRING_KEYS for v in BAD_STRINGS]
     p += [_setting(*kv) for kv in [
-        ("search.optimizers", "['pso2']"), ("report.baselines", "['pid']"),
+        ("search.optimizers", "['pso2']"), ("search.optimizers", "['alssa', 'alssa']"),
+        ("report.baselines", "['pid']"),
         ("report.figures", "1"), ("sim.disable_constraints", "'yes'"),
         ("plant.armature", "[0.1]"), ("plant.armature", "-1"),
         ("search.lower", "[1, 1]"), ("search.upper", "0.05", "search.lower[0]"),
