@@ -704,8 +704,8 @@ def _read_text(path: Path) -> str:
         raise ConfigError(f"config file {path}: cannot be read: {exc.strerror or exc}") from None
     if len(raw) > MAX_CONFIG_BYTES:
         raise ConfigError(f"config file {path}: larger than {MAX_CONFIG_BYTES} bytes; not a config")
-    try:
-        return raw.decode("utf-8")
+    try:                # utf-8-sig: a byte-order mark (Windows editors write one) is dropped
+        return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = raw[:exc.start].count(b"\n") + 1
         raise ConfigError(f"config file {path}: not UTF-8 text (byte 0x{raw[exc.start]:02x} on "

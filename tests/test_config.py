@@ -106,3 +106,15 @@ def test_committed_records_hold_no_absolute_paths():
     for path in [*results.rglob("*.json"), *results.rglob("*.log"), *results.rglob("*.md")]:
         text = path.read_text(errors="replace")
         assert not any(p in text for p in ("/work/", "/tmp/", "/root/", "/home/")), path
+
+
+def test_a_config_written_with_a_byte_order_mark_or_crlf_loads(tmp_path):
+    """Windows editors write a UTF-8 byte-order mark and CRLF line ends: the same config."""
+    from alssa_jax.config import load_config
+
+    body = "[sim]\nhorizon = 0.05\n[search]\npopulation = 4\n"
+    (tmp_path / "bom.toml").write_bytes(b"\xef\xbb\xbf" + body.encode())
+    (tmp_path / "crlf.toml").write_bytes(body.replace("\n", "\r\n").encode())
+    for name in ("bom.toml", "crlf.toml"):
+        cfg = load_config(tmp_path / name)
+        assert cfg.sim.horizon == 0.05 and cfg.search.population == 4, name
