@@ -16,7 +16,7 @@ nothing written; 130 / 143 SIGINT / SIGTERM: the run stops within about a second
 nothing behind (no DIR, no partial folder, no parent folder it made). The work runs in a worker
 thread; the signal handlers (main thread) only set a `threading.Event` that the search and every
 stage check, so no exception is ever raised inside JAX/XLA. A second signal, or a worker that has
-not stopped 3 s after the first, cleans up and ends the process at once (`os._exit`); after an
+not stopped STOP_GRACE_S (0.6 s) after the first, cleans up and ends the process at once (`os._exit`); after an
 interrupted run has cleaned up, further signals are ignored until the process exits.
 """
 
