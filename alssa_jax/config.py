@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from .registry import (ALSSA_DEFAULTS, CHECKPOINTS, CONTROLLER_GAINS, CONTROLLER_NAMES, DYNAMICS,
-                       EXECUTORS, INTEGRATORS, KERNEL_LANES, OPTIMIZER_NAMES, PRECISIONS,
-                       REFINE_MODES)
+                       EXECUTORS, INTEGRATORS, KERNEL_LANES, MIN_POPULATION, OPTIMIZER_NAMES,
+                       PRECISIONS, REFINE_MODES)
 
 AUTO = "auto"                    # sim.backend / executor / precision: this host's fastest path (auto.py)
 
@@ -442,6 +442,10 @@ class SearchConfig:
             if n in self.optimizers[:k]:
                 raise ConfigError(f"search.optimizers: {n!r} is listed twice; give each optimiser once")
         _int_range("search.population", self.population, 1, MAX_POPULATION)
+        for n in self.optimizers or (self.optimizer,):
+            if self.population < MIN_POPULATION.get(n, 1):
+                raise ConfigError(f"search.population: {n} needs at least {MIN_POPULATION[n]} "
+                                  f"candidates an iteration, got {self.population}")
         _int_range("search.iterations", self.iterations, 1, MAX_ITERATIONS)
         _int_range("search.runs", self.runs, 1, MAX_RUNS)
         if self.runs * self.population > MAX_BATCH:

@@ -31,11 +31,11 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import optimizer as opt
+from .registry import MIN_POPULATION
 
 CMA_STD_INIT = 0.25   # CMA-ES initial step size, as a fraction of each side of the box
 
 _CLASSES = {"cma_es": "CMA_ES", "pso": "PSO", "de": "DifferentialEvolution"}
-_MIN_POPULATION = {"cma_es": 2, "pso": 1, "de": 4}
 # Storn & Price (1997) for separable objectives: a low crossover rate changes few coordinates a
 # trial, so a coordinate-wise structure is searched nearly one axis at a time.
 DE_SEPARABLE = {"crossover_rate": 0.1, "differential_weight": 0.5}
@@ -46,8 +46,8 @@ def _algorithm(algorithm: str, population: int, dim: int):
     """The evosax algorithm object for (algorithm, N, D); cached so its jitted methods are reused."""
     import evosax.algorithms as algorithms
 
-    if population < _MIN_POPULATION[algorithm]:
-        raise ValueError(f"{algorithm}: population must be >= {_MIN_POPULATION[algorithm]}, "
+    if population < MIN_POPULATION[algorithm]:
+        raise ValueError(f"{algorithm}: population must be >= {MIN_POPULATION[algorithm]}, "
                          f"got {population}")
     # concrete arrays even when first called inside a trace: the cached object outlives it (a
     # tracer kept in it would leak into the next trace that reuses the object)
@@ -96,7 +96,7 @@ def make_strategy(algorithm: str, *, name: str | None = None, **settings) -> opt
         raise ValueError(f"unknown evosax strategy {algorithm!r}; allowed: {', '.join(_CLASSES)}")
     name = name or algorithm
     if settings:
-        probe = _algorithm(algorithm, max(_MIN_POPULATION[algorithm], 4), 1)
+        probe = _algorithm(algorithm, max(MIN_POPULATION[algorithm], 4), 1)
         fields = probe.default_params.__dataclass_fields__
         unknown = sorted(set(settings) - set(fields))
         if unknown:

@@ -35,6 +35,9 @@ CONTROLLER_NAMES = tuple(CONTROLLER_GAINS)
 # Optimisers (init / ask / tell strategies).
 OPTIMIZER_NAMES = ("alssa", "ssa", "random_search", "alssa_corrected", "cma_es", "pso", "de",
                    "de_separable")
+# The smallest population each optimiser works with (evosax's CMA-ES needs 2 samples, DE 4: a
+# target and three others); the rest work with one candidate.
+MIN_POPULATION = {"cma_es": 2, "pso": 1, "de": 4, "de_separable": 4}
 # ALSSA's hyperparameters (eq. 29 inertia weight, eq. 33 leader count): the one source of defaults.
 ALSSA_DEFAULTS = {"w_max": 0.9, "w_min": 0.4, "b0": 0.75, "k0": 0.2}
 

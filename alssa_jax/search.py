@@ -20,7 +20,7 @@ import numpy as np
 
 from . import optimizer as opt
 from .config import MAX_RUNS, MAX_SEED, Config
-from .registry import OPTIMIZER_NAMES
+from .registry import MIN_POPULATION, OPTIMIZER_NAMES
 from .rollout import Engine
 from .objective import fitness_fn, max_torque_of, scenario_metrics, search_bounds, search_objective
 from .refine import RefineResult, refine_gains
@@ -257,6 +257,9 @@ def run_search(engine: Engine, controller: str | None = None, optimizer: str | N
         raise ValueError(f"run_search: unknown optimizer {optimizer!r}; allowed: "
                          f"{', '.join(OPTIMIZER_NAMES)}")
     opt.get_strategy(optimizer)              # a missing optional library: a clear ValueError
+    if cfg.search.population < MIN_POPULATION.get(optimizer, 1):
+        raise ValueError(f"run_search: {optimizer} needs search.population >= "
+                         f"{MIN_POPULATION[optimizer]}, got {cfg.search.population}")
     seed = cfg.search.seed if seed is None else seed
     runs = cfg.search.runs if runs is None else runs
     _check_runs_and_seed(runs, seed)
