@@ -581,6 +581,16 @@ class ScenariosConfig:
                 raise ConfigError(f"scenarios.{name}: must be >= 0, got {list(rng)}")
         if self.heldout and not self.ranges():
             raise ConfigError("scenarios.heldout: needs at least one scenario range to make a grid of")
+        if self.heldout:
+            from .scenarios import grid_size      # numpy only
+
+            size = grid_size(self.ranges(), self.heldout_points)
+            if size > self.heldout_points:
+                varying = sum(1 for lo, hi in self.ranges().values() if hi > lo)
+                raise ConfigError(f"scenarios.heldout_points: {varying} varying fields make a "
+                                  f"held-out grid of at least {size} points (2^{varying} corners + "
+                                  f"the centre), more than {self.heldout_points}; raise it or "
+                                  f"vary fewer fields")
 
     def ranges(self) -> dict[str, tuple[float, float]]:
         """The given ranges, field -> (low, high)."""

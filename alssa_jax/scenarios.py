@@ -44,12 +44,19 @@ def draw(ranges: Mapping[str, tuple[float, float]], count: int, seed: int) -> di
             for name, (lo, hi) in ranges.items()}
 
 
+def grid_size(ranges: Mapping[str, tuple[float, float]], max_points: int = 729) -> int:
+    """How many points `grid` makes: 3^n for n varying fields if that fits max_points, else
+    2^n corners + the centre (which may exceed max_points: `grid` then refuses)."""
+    n = sum(1 for lo, hi in ranges.values() if hi > lo)
+    return 3 ** n if 3 ** n <= max_points else 2 ** n + 1
+
+
 def grid(ranges: Mapping[str, tuple[float, float]], max_points: int = 729) -> dict[str, np.ndarray]:
     """The held-out grid: each field (G,) float64 (see the module docstring)."""
     check_ranges(ranges)
     varying = [n for n, (lo, hi) in ranges.items() if hi > lo]
     fixed = {n: float(lo) for n, (lo, hi) in ranges.items() if not hi > lo}
-    if 3 ** len(varying) <= max_points:
+    if grid_size(ranges, max_points) == 3 ** len(varying):
         levels = {n: (ranges[n][0], 0.5 * (ranges[n][0] + ranges[n][1]), ranges[n][1]) for n in varying}
         points = list(itertools.product(*(levels[n] for n in varying)))
     else:
