@@ -56,7 +56,7 @@ def grid(ranges: Mapping[str, tuple[float, float]], max_points: int = 729) -> di
     check_ranges(ranges)
     varying = [n for n, (lo, hi) in ranges.items() if hi > lo]
     fixed = {n: float(lo) for n, (lo, hi) in ranges.items() if not hi > lo}
-    if grid_size(ranges, max_points) == 3 ** len(varying):
+    if 3 ** len(varying) <= max_points:          # the rule grid_size counts
         levels = {n: (ranges[n][0], 0.5 * (ranges[n][0] + ranges[n][1]), ranges[n][1]) for n in varying}
         points = list(itertools.product(*(levels[n] for n in varying)))
     else:

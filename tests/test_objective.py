@@ -107,7 +107,12 @@ def test_heldout_grid_covers_the_corners_and_is_disjoint_from_the_draw():
     drawn = {tuple(d[k][i] for k in RANGES) for i in range(256)}
     assert not (pts & drawn)
     big = {k: (0.0, 1.0) for k in sc.FIELDS}                  # 8 fields: 2^8 + centre
-    assert sc.count(sc.grid(big)) == 257
+    assert sc.count(sc.grid(big)) == 257 == sc.grid_size(big)
+    assert sc.grid_size(RANGES) == 27 and sc.grid_size(RANGES, 26) == 9   # 2^3 + centre
+    one = {"model_scale": (0.5, 1.5)}                         # 3 levels = 2 corners + centre
+    assert sc.grid_size(one, 2) == 3
+    with pytest.raises(ValueError, match="more than 2"):      # over its cap: refused
+        sc.grid(one, 2)
 
 
 def test_bad_ranges_name_the_field():
