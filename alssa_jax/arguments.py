@@ -99,13 +99,17 @@ def batch_gains(params_batch, controller: str, names: tuple[str, ...], where: st
     return batch
 
 
+def check_scenario_type(scenario, where: str, what: str, kind: str = "a Scenario (alssa_jax.Scenario)") -> None:
+    """TypeError unless scenario is None or a Scenario."""
+    if scenario is not None and not isinstance(scenario, Scenario):
+        raise TypeError(f"{where}: {what} must be {kind} or None, got {type(scenario).__name__}")
+
+
 def check_scenarios(scenarios, batch: int) -> None:
     """evaluate's scenarios: None, or a Scenario batched over the B gain rows."""
+    check_scenario_type(scenarios, "evaluate", "scenarios", "a batched Scenario")
     if scenarios is None:
         return
-    if not isinstance(scenarios, Scenario):
-        raise TypeError(f"evaluate: scenarios must be a batched Scenario or None, got "
-                        f"{type(scenarios).__name__}")
     want = {"initial_position": (batch, 6), "initial_velocity": (batch, 6),
             "disturbance_amplitude": (batch,), "model_scale": (batch,)}
     for field, shape in want.items():

@@ -30,7 +30,7 @@ import numpy as np
 from .closed_loop import (MetricSums, accumulate, finish, rollout_metrics,  # noqa: F401
                           rollout_trajectory, zero_sums)
 from . import auto
-from .arguments import batch_gains, single_gains
+from .arguments import batch_gains, check_scenario_type, single_gains
 from .cache import enable_compilation_cache
 from .config import Config, load_config, to_toml
 from .controllers import CONTROLLERS, default_gains, make_controller
@@ -192,7 +192,7 @@ class Engine:
         """
         names = self.controller(name).gain_names
         gains_batch = batch_gains(gains_batch, name, names, where="Engine.evaluate")
-        _check_scenario_type(scenarios, "Engine.evaluate", "scenarios")
+        check_scenario_type(scenarios, "Engine.evaluate", "scenarios")
         with self.precision():
             gains = self.gains(name, gains_batch)
             batch = jax.tree_util.tree_leaves(gains)[0].shape[0]
@@ -204,16 +204,10 @@ class Engine:
         """The full trajectory of one rollout (params: a dict, gains NamedTuple or (D,) vector;
         None: the config's gains)."""
         params = single_gains(params, name, self.controller(name).gain_names, where="Engine.trajectory")
-        _check_scenario_type(scenario, "Engine.trajectory", "scenario")
+        check_scenario_type(scenario, "Engine.trajectory", "scenario")
         with self.precision():
             scenario = default_scenario(self.cfg) if scenario is None else scenario
             return self._jit("trajectory", name)(self.gains(name, params), scenario)
-
-
-def _check_scenario_type(scenario, where: str, what: str) -> None:
-    if scenario is not None and not isinstance(scenario, Scenario):
-        raise TypeError(f"{where}: {what} must be a Scenario (alssa_jax.Scenario) or None, got "
-                        f"{type(scenario).__name__}")
 
 
 _ENGINES: dict[str, Engine] = {}

@@ -44,10 +44,6 @@ def one_run(config: Path, sets: list[str], cache: Path, out: Path, code: Path = 
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}): {proc.stderr[-2000:]}")
     result = json.loads((out / "result.json").read_text())
-    imported = subprocess.run([sys.executable, "-c", "import alssa_jax; print(alssa_jax.__file__)"],
-                              env=env, capture_output=True, text=True, cwd=out.parent).stdout
-    if Path(imported.strip()).resolve().parent.parent != code.resolve():
-        raise SystemExit(f"second_run.py: the run imported {imported.strip()}, not the code in {code}")
     return {"process_wall_s": wall,
             "search_compile_s": sum(result["compile_seconds"].values()),
             "search_run_s": sum(result["run_seconds"].values()),
@@ -102,7 +98,19 @@ def _worktree(rev: str):
             subprocess.run(["git", "worktree", "remove", "--force", str(path)], cwd=ROOT)
 
 
+def _check_imports(code: Path) -> None:
+    """one_run's environment (PYTHONPATH = code, run from another folder) imports code's alssa_jax."""
+    with tempfile.TemporaryDirectory() as tmp:
+        imported = subprocess.run([sys.executable, "-c", "import alssa_jax; print(alssa_jax.__file__)"],
+                                  env={**os.environ, "PYTHONPATH": str(code)}, capture_output=True,
+                                  text=True, cwd=tmp).stdout.strip()
+    if Path(imported).resolve().parent.parent != code.resolve():
+        raise SystemExit(f"second_run.py: the runs would import {imported}, not the code in {code}")
+
+
 def _measure(args, scan_configs: list[str], codes: dict) -> list[dict]:
+    for where, _ in codes.values():
+        _check_imports(where)
     rows = []
     for name in args.configs.split(","):
         sets = [f"sim.horizon={args.paper_horizon}"] if name == "paper" else []
