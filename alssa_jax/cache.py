@@ -6,9 +6,10 @@ the repository). A root that cannot be created or written does not break a run: 
 uses a temporary directory for this process (nothing is then reused by the next run).
 
 JAX's persistent cache (root/jax) stores compiled XLA executables by the hash of their HLO, the
-flags and the device; it cannot store one that holds a host callback (the search loop, with its
-progress bar, stop flag and native C calls, is compiled anew each run), but it does store the
-float64 evaluation trajectories of the scan executor and the engine's jitted evaluate. On a GPU,
+flags and the device, if they took at least MIN_COMPILE_SECONDS to compile; it cannot store one
+that holds a Python host callback. On the CPU the search loop's host calls (native C rollouts,
+progress bar, stop flag) are XLA FFI calls (`host_ffi`), so it stores the search too; a GPU
+program's host calls stay Python callbacks and its search loop is compiled anew each run. On a GPU,
 XLA's kernel cache file (root/jax/xla_gpu_kernel_cache_file) also keeps every compiled kernel,
 the one-kernel rollout's Triton kernel included, which the search executable reuses.
 

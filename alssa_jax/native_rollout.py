@@ -9,8 +9,10 @@ once (controllers.py, chain.py, plant.py, rollout.py); the C is an artefact of t
 
 One C call advances W rollouts in the lanes of the host's vector registers (W = 8 in float64 with
 AVX-512), their transcendentals through glibc's libmvec; groups of W run over OpenMP threads. The
-call enters compiled JAX code through `jax.pure_callback`, so the search (one compiled `lax.scan`)
-uses it like any executor. No -ffast-math: NaN and Inf keep their meaning (divergence detection
+call enters a compiled CPU program as an XLA FFI custom call (`host_ffi`: the program holds no
+Python object, so JAX's persistent cache stores it and a second run does not compile it again),
+elsewhere (a GPU program, no FFI header) through `jax.pure_callback`; either way the search (one
+compiled loop) uses it like any executor. No -ffast-math: NaN and Inf keep their meaning (divergence detection
 relies on them). The emitted C and the shared object are kept in cache_dir().
 
 Public API
@@ -48,12 +50,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import jaxpr_to_c
+from . import host_ffi, jaxpr_to_c
 from .cache import writable_dir
 from .config import Config, ConfigError
 from .controllers import Controller
 from .closed_loop import rollout_metrics, rollout_trajectory
 from .plant import complete_scenario
+from .toolchain import compiler, compiler_version
 from .types import Scenario, Task
 
 # -O2 and the host's vector units; no -ffast-math (NaN/Inf honoured); no FMA contraction, so the
@@ -71,19 +74,6 @@ SYMBOL = "alssa_rollout"
 COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 
-def compiler() -> str:
-    """The C compiler: $CC, else the first of cc, gcc, clang on PATH; ConfigError if none."""
-    env = os.environ.get("CC")
-    candidates = [env] if env else ["cc", "gcc", "clang"]
-    for c in candidates:
-        path = shutil.which(c)
-        if path:
-            return path
-    raise ConfigError("sim.executor = 'native' needs a C compiler: "
-                      + (f"CC={env!r} is not on PATH" if env else "none of cc, gcc, clang is on PATH")
-                      + " (install one, set CC, or use sim.executor = 'scan')")
-
-
 def cache_dir() -> Path:
     """cache.cache_root() / "native", created ($ALSSA_JAX_CACHE, else $XDG_CACHE_HOME/alssa_jax,
     else ~/.cache/alssa_jax); a temporary directory, with one warning, if it is not writable."""
@@ -93,18 +83,13 @@ def cache_dir() -> Path:
 @functools.lru_cache(maxsize=None)
 def _toolchain_id(cc: str) -> str:
     """What besides the source decides the binary: compiler version, flags, the host's CPU."""
-    try:
-        version = subprocess.run([cc, "--version"], capture_output=True, text=True,
-                                 timeout=30).stdout.splitlines()[:1]
-    except (OSError, subprocess.SubprocessError):
-        version = []
     cpu = ""
     try:
         with open("/proc/cpuinfo") as f:
             cpu = "".join(l for l in f if l.startswith(("model name", "flags")))[:4096]
     except OSError:
         pass
-    return "\n".join([cc, *version, " ".join(CFLAGS), cpu])
+    return "\n".join([cc, compiler_version(cc), " ".join(CFLAGS), cpu])
 
 
 @dataclass(eq=False)
@@ -379,8 +364,13 @@ def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lane
         batch = leaves[0].shape[0]
         packed = jnp.concatenate([jnp.broadcast_to(x, (batch, *shape)).reshape(batch, -1)
                                   for x, shape in zip(leaves, in_shapes)], axis=1)
-        out = jax.pure_callback(native, jax.ShapeDtypeStruct((batch, native.n_out), native.dtype),
-                                packed, vmap_method="broadcast_all")
+        call = host_ffi.rollout_fn(native.path.stem, ctypes.cast(native.lib[SYMBOL], ctypes.c_void_p).value,
+                                   native.lib, threads=native.threads, n_out=native.n_out)
+        if call is not None:             # a CPU program: an FFI call, so the program can be cached
+            out = call(packed)
+        else:
+            out = jax.pure_callback(native, jax.ShapeDtypeStruct((batch, native.n_out), native.dtype),
+                                    packed, vmap_method="broadcast_all")
         fields, offset = [], 0
         for leaf in out_leaves:
             size = int(np.prod(leaf.shape, dtype=int))

@@ -43,6 +43,7 @@ from jax import lax
 from jax.experimental import io_callback
 from jax.flatten_util import ravel_pytree
 
+from . import host_ffi
 from .registry import ALSSA_DEFAULTS, OPTIMIZER_NAMES
 
 __all__ = [
@@ -477,10 +478,27 @@ def median_inf(x):
     return (s[n // 2 - 1] + s[n // 2]) / 2
 
 
-def _stop_requested(stop, t) -> jax.Array:
-    """Read the host flag ``stop.is_set()`` after iteration t (an unbatched bool scalar)."""
-    return io_callback(lambda _t: np.bool_(stop.is_set()), jax.ShapeDtypeStruct((), jnp.bool_),
-                       t, ordered=False)
+def _stop_reader(stop) -> Callable:
+    """t -> the host flag ``stop.is_set()`` after iteration t (an unbatched bool scalar): an XLA
+    FFI call in a CPU program (which JAX's persistent cache can then store), else ``io_callback``."""
+    call = host_ffi.flag_fn(stop.is_set)
+    if call is not None:
+        return call
+    return lambda t: io_callback(lambda _t: np.bool_(stop.is_set()),
+                                 jax.ShapeDtypeStruct((), jnp.bool_), t, ordered=False)
+
+
+def _reporter(progress) -> Callable:
+    """report(t, best) calling the host's ``progress(int(t), float(best))`` for each element of
+    best: an XLA FFI call in a CPU program, else ``jax.debug.callback``."""
+    call = host_ffi.report_fn(progress)
+    if call is not None:
+        return call
+
+    def report(t, best):
+        progress(int(t), float(best))
+
+    return lambda t, best: jax.debug.callback(report, t, best)
 
 
 def minimize(
@@ -504,11 +522,12 @@ def minimize(
     lower, upper: (D,) arrays or matching pytrees (see :func:`flat_bounds`).
     params: strategy hyperparameters (default ``strategy.default_params``).
     progress: optional host function ``progress(iteration, best)`` called from
-        inside the compiled loop (``jax.debug.callback``) after every
+        inside the compiled loop (an XLA FFI call on the CPU, else ``jax.debug.callback``:
+        see :mod:`alssa_jax.host_ffi`) after every
         ``progress_every``-th iteration and after the last one.  Under ``vmap`` it
         is called once per batch member, in order.
     stop: optional host object with ``is_set()`` (a ``threading.Event``), read after every
-        iteration (``io_callback``); once set, the loop ends after that iteration and
+        iteration (likewise, else ``io_callback``); once set, the loop ends after that iteration and
         ``final_state.iteration`` < T counts the iterations done.  Under ``vmap`` the flag is
         one scalar for the whole batch, so every member stops at the same iteration.  Results
         of a run that is not stopped do not depend on ``stop``.
@@ -529,9 +548,8 @@ def minimize(
     if every < 1:
         raise ValueError(f"progress_every must be >= 1, got {progress_every}")
     batch_unravel = jax.vmap(unravel)
-
-    def report(t, best):
-        progress(int(t), float(best))
+    report = None if progress is None else _reporter(progress)
+    stop_requested = None if stop is None else _stop_reader(stop)
 
     def body(carry):
         t, _, state, hist = carry
@@ -540,12 +558,12 @@ def minimize(
         state = strategy.tell(state, candidates, fitness, params)
         if progress is not None:
             lax.cond((t % every == 0) | (t == T - 1),
-                     lambda: jax.debug.callback(report, t, state.best_fitness),
+                     lambda: report(t, state.best_fitness),
                      lambda: None)
         failed = jnp.sum(~(state.fitness < jnp.inf)).astype(jnp.int32)
         row = History(state.best_fitness, state.best_position, median_inf(state.fitness), failed)
         hist = jax.tree.map(lambda h, r: h.at[t].set(r), hist, row)
-        stopped = jnp.asarray(False) if stop is None else _stop_requested(stop, t)
+        stopped = jnp.asarray(False) if stop is None else stop_requested(t)
         return t + 1, stopped, state, hist
 
     state0 = strategy.init(key, lo, hi, params)

@@ -11,7 +11,8 @@ float32 search) whose float64 evaluation trajectories JAX's persistent cache can
 `--baseline REV` runs the code of git revision REV too (a temporary worktree, the same venv), each
 config right before this code's, so that both meet the same machine (the CPU's speed drifts by
 10-15 % over hours on a shared host).
-Writes benchmarks/results/second-run-<platform>.json (with --baseline: second-run-ab-<platform>.json).
+Writes benchmarks/results/second-run-<platform>.json (with --baseline: second-run-ab-<platform>.json;
+--tag NAME: NAME-<platform>.json).
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def main(argv=None) -> int:
     ap.add_argument("--configs", default="smoke,paper")
     ap.add_argument("--paper-horizon", type=float, default=0.5, help="s (the paper's is 10)")
     ap.add_argument("--scan", default="", help="configs to run on the chain scan path too")
+    ap.add_argument("--tag", default=None, help="record name (default second-run or second-run-ab)")
     ap.add_argument("--baseline", default=None, metavar="REV",
                     help="also run the code of git revision REV (a temporary worktree), each config "
                          "right before this code's, so that both meet the same machine")
@@ -69,7 +71,7 @@ def main(argv=None) -> int:
         rows = _measure(args, scan_configs, codes)
     record = {"env": environment(), "paper_horizon_s": args.paper_horizon,
               "code": {k: rev for k, (_, rev) in codes.items()}, "rows": rows}
-    path = write_record("second-run" + ("-ab" if args.baseline else ""), record)
+    path = write_record(args.tag or ("second-run" + ("-ab" if args.baseline else "")), record)
     print(table(rows, ["config", "code", "path", "run", "backend", "executor", "precision",
                        "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s"]))
     print(f"wrote {shown(path)}")

@@ -1,0 +1,158 @@
+"""The XLA FFI host bridge (alssa_jax.host_ffi): the stop flag, the progress report and the C
+rollout as FFI calls in CPU programs, equal to the Python callbacks they replace, and the search
+executable stored by JAX's persistent cache so that a second process does not compile it."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import alssa_jax
+from alssa_jax import host_ffi, native_rollout, optimizer, search
+from alssa_jax.config import load_config
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMOKE = os.path.join(ROOT, "configs", "smoke.toml")
+NATIVE = ["sim.backend=chain", "sim.executor=native", "sim.precision=float32"]
+
+needs_bridge = pytest.mark.skipif(not native_rollout.toolchain_works(),
+                                  reason="no C compiler that builds OpenMP here")
+
+
+def _loop(flag, report, x, n=5):
+    def body(carry):
+        t, _, acc = carry
+        acc = acc + x
+        report(t, acc)
+        return t + 1, flag(t), acc
+
+    return jax.lax.while_loop(lambda c: (c[0] < n) & ~c[1], body, (0, False, x))
+
+
+@needs_bridge
+def test_flag_and_report_in_a_loop_and_under_vmap():
+    assert host_ffi.available(), host_ffi.unavailable_reason()
+    seen, stop = [], threading.Event()
+    flag = host_ffi.flag_fn(stop.is_set)
+    report = host_ffi.report_fn(lambda t, v: seen.append((t, v)))
+    assert flag is not None and report is not None
+
+    t, stopped, acc = jax.jit(lambda x: _loop(flag, report, x))(jnp.float32(1.5))
+    assert (int(t), bool(stopped), float(acc)) == (5, False, 9.0)
+    assert seen == [(0, 3.0), (1, 4.5), (2, 6.0), (3, 7.5), (4, 9.0)]
+
+    seen.clear()                                  # batched values: one call per element, in order
+    t, _, acc = jax.jit(jax.vmap(lambda x: _loop(flag, report, x, n=2)))(jnp.arange(3.0))
+    np.testing.assert_array_equal(acc, [0.0, 3.0, 6.0])
+    assert seen == [(0, 0.0), (0, 2.0), (0, 4.0), (1, 0.0), (1, 3.0), (1, 6.0)]
+
+    seen.clear()                                  # the flag set: the loop ends after one iteration
+    stop.set()
+    t, stopped, _ = jax.jit(lambda x: _loop(flag, report, x))(jnp.float32(1.5))
+    assert (int(t), bool(stopped), seen) == (1, True, [(0, 3.0)])
+
+
+@needs_bridge
+def test_a_raising_host_function_does_not_end_the_program():
+    def boom(*_):
+        raise RuntimeError("boom")
+
+    flag, report = host_ffi.flag_fn(boom), host_ffi.report_fn(boom)
+    t, stopped, acc = jax.jit(lambda x: _loop(flag, report, x))(jnp.float32(1.0))
+    assert (int(t), bool(stopped), float(acc)) == (5, False, 6.0)   # a failing flag reads False
+
+
+@needs_bridge
+def test_no_program_holds_a_python_callback():
+    """The search loop of a native CPU search lowers with FFI custom calls and no host callback
+    (what JAX's persistent cache refuses)."""
+    cfg = load_config(SMOKE, overrides=[*NATIVE, "search.iterations=2", "search.population=4", "sim.horizon=0.05"])
+    engine = alssa_jax.get_engine(cfg)
+    engine.activate()
+    relay = search._Relay()
+    run = search.make_search(engine, "alssa_rbftsm", "alssa", relay, 1, stop=relay)
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(1))
+    bound = jnp.zeros(6, engine.dtype)
+    lowered = run.lower(keys, None, bound, bound, search.strategy_params(cfg, "alssa"))
+    text = lowered.as_text()
+    for target in (host_ffi.ROLLOUT_TARGET, host_ffi.FLAG_TARGET, host_ffi.REPORT_TARGET):
+        assert f'"{target}"' in text or f"@{target}" in text, target
+    assert "xla_python_cpu_callback" not in text and "xla_ffi_python_cpu_callback" not in text
+    assert not lowered._lowering.compile_args.get("host_callbacks")
+
+
+@needs_bridge
+def test_results_equal_the_python_callbacks(monkeypatch):
+    cfg = load_config(SMOKE, overrides=[*NATIVE, "search.iterations=4", "search.population=6", "sim.horizon=0.1"])
+    with_ffi = search.run_search(alssa_jax.get_engine(cfg), quiet=True)
+    monkeypatch.setattr(host_ffi, "available", lambda: False)
+    with_callbacks = search.run_search(alssa_jax.get_engine(cfg), quiet=True)
+    np.testing.assert_array_equal(with_ffi.best_gains, with_callbacks.best_gains)
+    np.testing.assert_array_equal(with_ffi.best_objective, with_callbacks.best_objective)
+    np.testing.assert_array_equal(with_ffi.history_best, with_callbacks.history_best)
+    np.testing.assert_array_equal(with_ffi.history_food, with_callbacks.history_food)
+
+
+@needs_bridge
+def test_an_unregistered_key_is_a_clear_error():
+    def call(x):
+        return jax.ffi.ffi_call(host_ffi.FLAG_TARGET, jax.ShapeDtypeStruct((), jnp.bool_),
+                                has_side_effect=True)(x, key="never-registered")
+
+    with pytest.raises(Exception, match="no flag registered under this key"):
+        jax.block_until_ready(jax.jit(call)(jnp.int32(0)))
+
+
+def test_unavailable_off_the_cpu(monkeypatch):
+    from alssa_jax import _platform
+
+    with _platform.building_for("gpu"):
+        assert not host_ffi.available()
+        assert host_ffi.flag_fn(lambda: False) is None
+        assert host_ffi.report_fn(print) is None
+
+
+_SECOND_PROCESS = textwrap.dedent("""
+    import json, logging, sys
+    import alssa_jax
+    from alssa_jax import cache, search
+    from alssa_jax.config import load_config
+    import jax
+    hits = []
+    class Hits(logging.Handler):
+        def emit(self, record):
+            if "Persistent compilation cache hit" in record.getMessage():
+                hits.append(record.args[0])
+    logger = logging.getLogger("jax._src.compiler")
+    logger.setLevel(logging.DEBUG)
+    logger.addHandler(Hits())
+    cache.enable_compilation_cache()
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    cfg = load_config(sys.argv[1], overrides=["sim.backend=chain", "sim.executor=native",
+                                              "sim.precision=float32", "search.iterations=3",
+                                              "search.population=4", "sim.horizon=0.05"])
+    result = search.run_search(alssa_jax.get_engine(cfg), quiet=True)
+    print(json.dumps({"hits": hits, "j": float(result.best_objective.min())}))
+""")
+
+
+@needs_bridge
+def test_a_second_process_reuses_the_compiled_search(tmp_path):
+    env = dict(os.environ, ALSSA_JAX_CACHE=str(tmp_path / "cache"), PYTHONPATH=ROOT)
+    env.pop("ALSSA_JAX_NO_FFI", None)
+    runs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", _SECOND_PROCESS, SMOKE], env=env, cwd=tmp_path,
+                             capture_output=True, text=True, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    assert "jit_run" not in runs[0]["hits"]
+    assert "jit_run" in runs[1]["hits"], runs[1]
+    assert runs[0]["j"] == runs[1]["j"]
