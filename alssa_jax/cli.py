@@ -128,7 +128,7 @@ class _RunState:
             _clean(self.tmp, self.created)
         # os._exit skips atexit: stop the C builds in flight here. The module may be half
         # imported (a signal during its import): then nothing of it has started a build.
-        stop_builds = getattr(sys.modules.get("alssa_jax.native_rollout"), "stop_builds", None)
+        stop_builds = getattr(sys.modules.get("alssa_jax.toolchain"), "stop_builds", None)
         if stop_builds is not None:
             with contextlib.suppress(Exception):
                 stop_builds()

@@ -15,7 +15,8 @@ search. Here each is an XLA FFI custom call on the CPU instead, made by:
 The executable holds only the target names and string keys, which are the same in every process
 that builds the same program; the pointers behind the keys live in a table of the small C bridge
 below, filled by this process while it traces, before anything runs. The bridge is C against
-XLA's C FFI header (`jax.ffi.include_dir()`), built once into the native cache (about 0.1 s).
+XLA's C FFI header (`jax.ffi.include_dir()`), built once into the native cache by
+`toolchain.compile_c` (about 0.1 s).
 
 The three return None where the bridge cannot be used: the program is not built for the CPU
 (`_platform.trace_platform()`) or is partitioned over several devices (`sharding.use_devices`),
@@ -30,7 +31,6 @@ import ctypes
 import hashlib
 import itertools
 import os
-import subprocess
 import threading
 from pathlib import Path
 
@@ -38,8 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cache import writable_dir
-from .toolchain import compiler, compiler_version
+from .toolchain import compile_c
 
 ROLLOUT_TARGET = "alssa_rollout"
 FLAG_TARGET = "alssa_flag"
@@ -182,25 +181,10 @@ _RELAY_IDS = itertools.count()
 
 def _build() -> ctypes.CDLL:
     include = jax.ffi.include_dir()
-    header = Path(include, "xla", "ffi", "api", "c_api.h")
-    cc = compiler()
-    h = hashlib.sha256()
-    for part in (C_SOURCE, header.read_text(), cc, compiler_version(cc)):
-        h.update(part.encode())
-    folder = writable_dir("native")
-    path = folder / f"bridge-{h.hexdigest()[:24]}.so"
-    if not path.is_file():
-        folder.mkdir(parents=True, exist_ok=True)
-        src = folder / f".bridge-{os.getpid()}-{threading.get_ident()}.c"
-        tmp = src.with_suffix(".so")
-        try:
-            src.write_text(C_SOURCE)
-            subprocess.run([cc, "-O2", "-shared", "-fPIC", "-std=gnu11", "-I", include, str(src),
-                            "-o", str(tmp)], check=True, capture_output=True, timeout=120)
-            os.replace(tmp, path)                        # whole or not at all
-        finally:
-            for leftover in (src, tmp):
-                leftover.unlink(missing_ok=True)
+    header = Path(include, "xla", "ffi", "api", "c_api.h").read_bytes()
+    # the header's hash in the source: compile_c's cache key is the toolchain and the source
+    source = f"/* c_api.h sha256 {hashlib.sha256(header).hexdigest()} */\n" + C_SOURCE
+    path, _ = compile_c(source, include_dirs=(include,))
     lib = ctypes.CDLL(str(path))
     lib.alssa_bridge_register.argtypes = [ctypes.c_char_p, ctypes.c_void_p]
     lib.alssa_bridge_register.restype = ctypes.c_int

@@ -30,18 +30,10 @@ stop_builds()                                   kill the C builds in flight (at 
 
 from __future__ import annotations
 
-import atexit
-import contextlib
 import ctypes
 import functools
 import hashlib
 import os
-import shutil
-import signal
-import subprocess
-import tempfile
-import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,40 +48,15 @@ from .config import Config, ConfigError
 from .controllers import Controller
 from .closed_loop import rollout_metrics, rollout_trajectory
 from .plant import complete_scenario
-from .toolchain import compiler, compiler_version
+from .toolchain import CFLAGS, _toolchain_id, cache_dir, compile_c, compiler, stop_builds, toolchain_works
 from .types import Scenario, Task
 
-# -O2 and the host's vector units; no -ffast-math (NaN/Inf honoured); no FMA contraction, so the
-# C rounds like the scan rollout's XLA code. -O2, not -O3: the lanes are explicit vector types, so
-# -O3's extra loop vectorising and unrolling buys nothing; on the 2-core AMD EPYC (gcc 12) the
-# paper's float32 search C built in 2.8 s against 3.9 s and ran 21.1 against 21.8 ms a call (30
-# rollouts, 10 s), float64 and the scalar trajectories equal, outputs bit-identical.
-CFLAGS = ("-O2", "-march=native", "-fopenmp", "-fPIC", "-shared", "-fno-math-errno",
-          "-ffp-contract=off", "-std=gnu11")
 SYMBOL = "alssa_rollout"
 # XLA options for the programs around this executor's rollouts (the search loop, the evaluation
 # wrappers): all their arithmetic is the optimiser's update and packing, the rollouts are the C, so
 # LLVM's optimisation buys nothing there. The paper's search program compiled in 0.24 s against
 # 3.1 s, and ran 11.16 s against 11.12 s with the same result (2-core AMD EPYC).
 COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
-
-
-def cache_dir() -> Path:
-    """cache.cache_root() / "native", created ($ALSSA_JAX_CACHE, else $XDG_CACHE_HOME/alssa_jax,
-    else ~/.cache/alssa_jax); a temporary directory, with one warning, if it is not writable."""
-    return writable_dir("native")
-
-
-@functools.lru_cache(maxsize=None)
-def _toolchain_id(cc: str) -> str:
-    """What besides the source decides the binary: compiler version, flags, the host's CPU."""
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = "".join(l for l in f if l.startswith(("model name", "flags")))[:4096]
-    except OSError:
-        pass
-    return "\n".join([cc, compiler_version(cc), " ".join(CFLAGS), cpu])
 
 
 @dataclass(eq=False)
@@ -112,119 +79,6 @@ class NativeFunction:
         out = np.empty((rows.shape[0], self.n_out), self.dtype)
         self.lib.alssa_rollout(rows.shape[0], rows.ctypes.data, out.ctypes.data, int(self.threads))
         return out.reshape(*lead, self.n_out)
-
-
-_BUILD_PREFIX = ".build-"         # cache_dir()/.build-<pid>-*: one C build in flight
-_BUILDS: dict[int, tuple[subprocess.Popen, Path]] = {}   # the builds in flight, by id(process)
-_BUILDS_LOCK = threading.Lock()
-_STOPPED = False                  # stop_builds ran: the process is exiting
-
-
-def _kill_build(proc: subprocess.Popen) -> None:
-    """SIGKILL to the build's session: cc and its cc1 / as / ld (gone already: nothing to do)."""
-    with contextlib.suppress(OSError):
-        os.killpg(proc.pid, signal.SIGKILL)
-
-
-def stop_builds() -> None:
-    """Kill the C compilers still running and remove their build folders: at exit (atexit) and
-    before alssa-tune's hard exit on Ctrl-C, so that an interrupted run leaves no compiler
-    running on and nothing half-built in the cache."""
-    global _STOPPED
-    with _BUILDS_LOCK:
-        _STOPPED = True                              # and no new build starts
-        builds = list(_BUILDS.values())
-        _BUILDS.clear()
-    for proc, tmp in builds:
-        _kill_build(proc)
-        with contextlib.suppress(subprocess.SubprocessError, OSError):
-            proc.wait(timeout=1)
-        shutil.rmtree(tmp, ignore_errors=True)
-
-
-atexit.register(stop_builds)
-
-
-def _sweep_stale_builds(directory: Path) -> None:
-    """Remove the build folders of processes that are gone (killed before they could clean up)."""
-    for entry in directory.glob(f"{_BUILD_PREFIX}*"):
-        pid = entry.name[len(_BUILD_PREFIX):].split("-", 1)[0]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            shutil.rmtree(entry, ignore_errors=True)
-        except OSError:
-            pass                                     # alive (another user's): leave it
-
-
-def compile_c(source: str) -> tuple[Path, float]:
-    """The shared object of `source`, compiled into the cache unless already there.
-
-    Returns (path, seconds spent compiling; 0.0 for a cache hit).
-    """
-    cc = compiler()
-    key = hashlib.sha256((_toolchain_id(cc) + "\n" + source).encode()).hexdigest()[:32]
-    directory = cache_dir()
-    so = directory / f"rollout-{key}.so"
-    if so.exists():
-        return so, 0.0
-    directory.mkdir(parents=True, exist_ok=True)
-    _sweep_stale_builds(directory)
-    if _STOPPED:
-        raise RuntimeError("native rollout: the process is exiting; no new C build")
-    start = time.perf_counter()
-    tmp = Path(tempfile.mkdtemp(prefix=f"{_BUILD_PREFIX}{os.getpid()}-", dir=directory))
-    try:
-        src = tmp / "rollout.c"
-        src.write_text(source)
-        out = tmp / "rollout.so"
-        # its own session: a Ctrl-C reaches alssa-tune alone, which then stops the build itself
-        proc = subprocess.Popen([cc, *CFLAGS, "-o", str(out), str(src), "-lm"], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, start_new_session=True)
-        with _BUILDS_LOCK:
-            _BUILDS[id(proc)] = (proc, tmp)
-            if _STOPPED:                             # exiting: this build is not wanted
-                _kill_build(proc)
-        try:
-            stdout, stderr = proc.communicate()
-        except BaseException:                        # e.g. KeyboardInterrupt in a library call
-            _kill_build(proc)
-            proc.wait()
-            raise
-        finally:
-            with _BUILDS_LOCK:
-                _BUILDS.pop(id(proc), None)
-        if proc.returncode != 0:
-            tail = (stderr or stdout).strip().splitlines()[-5:]
-            raise RuntimeError(f"native rollout: {cc} failed ({proc.returncode}): " + " | ".join(tail))
-        (directory / f"rollout-{key}.c").write_text(source)
-        os.replace(out, so)                      # atomic: concurrent builders agree
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return so, time.perf_counter() - start
-
-
-_PROBE = """#include <math.h>
-#include <omp.h>
-int alssa_probe(double x) {
-    int n = 0;
-    #pragma omp parallel reduction(+:n)
-    n += (int)floor(x);
-    return n;
-}
-"""
-
-
-def toolchain_works() -> bool:
-    """Whether compiler() builds an OpenMP shared object with CFLAGS here: a tiny probe, compiled
-    once into the cache (a later call is a file lookup). False instead of an error."""
-    try:
-        compile_c(_PROBE)
-    except (ConfigError, RuntimeError, OSError):
-        return False
-    return True
 
 
 ROLLOUTS = {"metrics": rollout_metrics, "trajectory": rollout_trajectory}

@@ -7,7 +7,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from alssa_jax import auto, native_rollout
+from alssa_jax import auto, native_rollout, toolchain
 from alssa_jax.cli import main
 from alssa_jax.config import Config, ConfigError, SearchConfig, SimConfig, load_config
 from alssa_jax.rollout import get_engine
@@ -26,7 +26,7 @@ def host(monkeypatch):
 
     def use(platform: str, compiler: bool = True):
         monkeypatch.setattr(jax, "default_backend", lambda: platform)
-        monkeypatch.setattr(native_rollout.shutil, "which",
+        monkeypatch.setattr(toolchain.shutil, "which",
                             lambda name: f"/usr/bin/{name}" if compiler else None)
 
     return use
@@ -176,14 +176,14 @@ def test_a_second_load_finds_the_shared_object_without_emitting_the_c(monkeypatc
 def test_gpu_with_a_broken_toolchain_evaluates_on_the_scan(host, monkeypatch):
     """A compiler that cannot build the OpenMP probe keeps the GPU evaluation on the scan."""
     host("gpu")
-    monkeypatch.setattr(native_rollout, "CFLAGS", (*native_rollout.CFLAGS, "-fno-such-flag-x"))
-    native_rollout._toolchain_id.cache_clear()            # the flags are part of the toolchain id
+    monkeypatch.setattr(toolchain, "CFLAGS", (*toolchain.CFLAGS, "-fno-such-flag-x"))
+    toolchain._toolchain_id.cache_clear()                 # the flags are part of the toolchain id
     try:
         assert not native_rollout.toolchain_works()
         assert sim_of(auto.evaluation_config(Config())) == ("chain", "scan", "float64")
     finally:
         monkeypatch.undo()
-        native_rollout._toolchain_id.cache_clear()
+        toolchain._toolchain_id.cache_clear()
     assert native_rollout.toolchain_works()
 
 

@@ -26,6 +26,13 @@ needs_bridge = pytest.mark.skipif(not native_rollout.toolchain_works(),
                                   reason="no C compiler that builds OpenMP here")
 
 
+@pytest.fixture(autouse=True)
+def _bridge_asked_afresh(monkeypatch):
+    """A test before this one (same worker) may have hidden the C compiler when the bridge was
+    first asked for; the process then keeps the failure. Ask again here."""
+    monkeypatch.setattr(host_ffi, "_FAILED", None)
+
+
 def _loop(flag, report, x, n=5):
     def body(carry):
         t, _, acc = carry

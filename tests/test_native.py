@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from conftest import assert_metrics_close, three_scenarios
-from alssa_jax import jaxpr_to_c, native_rollout
+from alssa_jax import jaxpr_to_c, native_rollout, toolchain
 from alssa_jax.config import Config, ConfigError, SearchConfig, SimConfig
 from alssa_jax.rollout import get_engine
 from alssa_jax.search import run_search
@@ -183,7 +183,7 @@ def test_no_compiler_is_a_config_error(monkeypatch):
     with pytest.raises(ConfigError, match="needs a C compiler.*no-such-compiler-xyz"):
         native_rollout.compiler()
     monkeypatch.delenv("CC")
-    monkeypatch.setattr(native_rollout.shutil, "which", lambda name: None)
+    monkeypatch.setattr(toolchain.shutil, "which", lambda name: None)
     monkeypatch.setattr(native_rollout, "_BUILT", {})
     engine = get_engine(_cfg("native", horizon=0.01))
     with pytest.raises(ConfigError, match="sim.executor = 'native' needs a C compiler"):
@@ -219,7 +219,7 @@ def test_stop_builds_kills_the_compiler_and_leaves_no_build_folder(monkeypatch, 
                     "sleep 60\n")
     slow.chmod(0o755)
     monkeypatch.setenv("CC", str(slow))
-    monkeypatch.setattr(native_rollout, "_STOPPED", False)
+    monkeypatch.setattr(toolchain, "_STOPPED", False)
     errors = []
 
     def build():
@@ -231,10 +231,10 @@ def test_stop_builds_kills_the_compiler_and_leaves_no_build_folder(monkeypatch, 
     thread = threading.Thread(target=build, daemon=True)
     thread.start()
     for _ in range(200):                                      # until the compiler is running
-        if native_rollout._BUILDS:
+        if toolchain._BUILDS:
             break
         time.sleep(0.02)
-    (proc, folder), = native_rollout._BUILDS.values()
+    (proc, folder), = toolchain._BUILDS.values()
     assert folder.is_dir() and folder.name.startswith(".build-")
     start = time.monotonic()
     native_rollout.stop_builds()
