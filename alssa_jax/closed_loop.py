@@ -144,6 +144,17 @@ def rollout_trajectory(plant: Plant, controller: Controller, task: Task, gains,
 
 
 
+def _batched_like_inputs(carry, gains, scenario):
+    """carry, every leaf made to depend on the rollout's inputs (values unchanged: where(False)).
+
+    Under vmap the carry's constant leaves (zero sums, the RBF weights, the divergence flag) are
+    then batched from the start, as the step makes them: the scan's batching rule batches the
+    step's jaxpr once instead of twice (about 0.4 s of tracing each time for the chain step)."""
+    ref = jnp.asarray(scenario.initial_position)[0] + jax.tree_util.tree_leaves(gains)[0]
+    return jax.tree_util.tree_map(lambda c: jnp.where(False, ref.astype(jnp.result_type(c)), c),
+                                  carry)
+
+
 def scan_steps(step, carry, num_steps: int, unroll: int = 1, checkpoint: str = "none"):
     """carry after `step(carry, k)` for k = 0 .. num_steps - 1, by `lax.scan`.
 
@@ -182,6 +193,7 @@ def rollout_metrics(plant: Plant, controller: Controller, task: Task, gains,
     checkpoint: what reverse mode stores (`scan_steps`); only gradients care."""
     step = functools.partial(metrics_step, plant, controller, task, gains, scenario)
     carry = (initial_state(controller, scenario), zero_sums(scenario.initial_position))
+    carry = _batched_like_inputs(carry, gains, scenario)
     state, sums = scan_steps(step, carry, task.num_steps, task.unroll, checkpoint)
     return finish(sums, state.diverged, task.num_steps, task.steady_start)
 

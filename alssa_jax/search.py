@@ -150,7 +150,7 @@ def make_search(engine: Engine, controller: str, optimizer: str,
     after the iteration during which it was set.
     """
     strategy = opt.get_strategy(optimizer)
-    evaluate = _one_batch_under_vmap(scenario_metrics(engine, controller))
+    evaluate = _one_batch_under_vmap(jax.jit(scenario_metrics(engine, controller)))
     fit = fitness_fn(engine.cfg)
     log_space = engine.cfg.search.log_space
 
