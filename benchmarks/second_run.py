@@ -12,16 +12,17 @@ float32 search) whose float64 evaluation trajectories JAX's persistent cache can
 config right before this code's, so that both meet the same machine (the CPU's speed drifts by
 10-15 % over hours on a shared host).
 Writes benchmarks/results/second-run-<platform>.json (with --baseline: second-run-ab-<platform>.json;
---tag NAME: NAME-<platform>.json).
+--tag NAME: NAME-<platform>.json). `--repeat N` adds N warm runs per config and code, the codes
+alternating, and prints each code's median warm run.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -59,6 +60,9 @@ def main(argv=None) -> int:
     ap.add_argument("--paper-horizon", type=float, default=0.5, help="s (the paper's is 10)")
     ap.add_argument("--scan", default="", help="configs to run on the chain scan path too")
     ap.add_argument("--tag", default=None, help="record name (default second-run or second-run-ab)")
+    ap.add_argument("--repeat", type=int, default=0, metavar="N",
+                    help="N more warm runs per config and code after the first two, the codes "
+                         "alternating (host drift then meets both alike); prints their medians")
     ap.add_argument("--baseline", default=None, metavar="REV",
                     help="also run the code of git revision REV (a temporary worktree), each config "
                          "right before this code's, so that both meet the same machine")
@@ -70,7 +74,8 @@ def main(argv=None) -> int:
             codes = {"baseline": stack.enter_context(_worktree(args.baseline)), **codes}
         rows = _measure(args, scan_configs, codes)
     record = {"env": environment(), "paper_horizon_s": args.paper_horizon,
-              "code": {k: rev for k, (_, rev) in codes.items()}, "rows": rows}
+              "code": {k: rev for k, (_, rev) in codes.items()}, "repeat": args.repeat,
+              "warm_median_s": _warm_medians(rows), "rows": rows}
     path = write_record(args.tag or ("second-run" + ("-ab" if args.baseline else "")), record)
     print(table(rows, ["config", "code", "path", "run", "backend", "executor", "precision",
                        "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s"]))
@@ -110,6 +115,33 @@ def _check_imports(code: Path) -> None:
         raise SystemExit(f"second_run.py: the runs would import {imported}, not the code in {code}")
 
 
+def _warm_medians(rows: list[dict]) -> dict:
+    """{"config path code": median process wall of runs 2, 3, ...} (the warm runs)."""
+    groups: dict[str, list[float]] = {}
+    for r in rows:
+        if r["run"] >= 2:
+            groups.setdefault(f"{r['config']} {r['path']} {r['code']}", []).append(r["process_wall_s"])
+    return {k: statistics.median(v) for k, v in groups.items()}
+
+
+def _agree(name: str, path: str, runs: list[dict]) -> None:
+    first = runs[0]
+    for later in runs[1:]:
+        if first["best_objective"] != later["best_objective"]:
+            raise SystemExit(f"{name} {path}: a later run found J = {later['best_objective']!r}, "
+                             f"run 1 {first['best_objective']!r}")
+
+
+def _rows(name: str, path: str, overrides: list[str], code: str, rev: str, runs: list[dict],
+          first_run: int) -> list[dict]:
+    return [{"config": name, "code": code, "revision": rev, "overrides": overrides, "path": path,
+             "run": k, "backend": r["resolved"]["backend"], "executor": r["resolved"]["executor"],
+             "precision": r["resolved"]["precision"], **{key: r[key] for key in (
+                 "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s",
+                 "best_objective", "evaluation", "first_line")}}
+            for k, r in enumerate(runs, first_run)]
+
+
 def _measure(args, scan_configs: list[str], codes: dict) -> list[dict]:
     for where, _ in codes.values():
         _check_imports(where)
@@ -117,24 +149,31 @@ def _measure(args, scan_configs: list[str], codes: dict) -> list[dict]:
     for name in args.configs.split(","):
         sets = [f"sim.horizon={args.paper_horizon}"] if name == "paper" else []
         paths = {"auto": []} | ({"scan": ["sim.executor=scan"]} if name in scan_configs else {})
-        for (path, extra), (code, (where, rev)) in itertools.product(paths.items(), codes.items()):
+        for path, extra in paths.items():
             with tempfile.TemporaryDirectory() as tmp:
-                runs = [one_run(ROOT / "configs" / f"{name}.toml", sets + extra, Path(tmp) / "cache",
-                                Path(tmp) / f"out{k}", where) for k in (1, 2)]
-            first, second = runs
-            if first["best_objective"] != second["best_objective"]:
-                raise SystemExit(f"{name} {path}: run 2 found J = {second['best_objective']!r}, "
-                                 f"run 1 {first['best_objective']!r}")
-            for k, r in enumerate(runs, 1):
-                rows.append({"config": name, "code": code, "revision": rev,
-                             "overrides": sets + extra, "path": path, "run": k,
-                             "backend": r["resolved"]["backend"], "executor": r["resolved"]["executor"],
-                             "precision": r["resolved"]["precision"], **{key: r[key] for key in (
-                                 "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s",
-                                 "best_objective", "evaluation", "first_line")}})
-            rows[-1]["second_vs_first"] = second["process_wall_s"] / first["process_wall_s"]
-            print(table(rows[-2:], ["config", "code", "path", "run", "process_wall_s",
-                                    "search_compile_s", "search_run_s", "evaluation_s"]), flush=True)
+                config = ROOT / "configs" / f"{name}.toml"
+                runs = {}
+                for code, (where, _) in codes.items():
+                    cache = Path(tmp) / f"cache-{code}"
+                    runs[code] = [one_run(config, sets + extra, cache, Path(tmp) / f"out-{code}{k}", where)
+                                  for k in (1, 2)]
+                    _agree(name, path, runs[code])
+                    rows.extend(_rows(name, path, sets + extra, code, codes[code][1], runs[code], 1))
+                    rows[-1]["second_vs_first"] = runs[code][1]["process_wall_s"] / runs[code][0]["process_wall_s"]
+                    print(table(rows[-2:], ["config", "code", "path", "run", "process_wall_s",
+                                            "search_compile_s", "search_run_s", "evaluation_s"]), flush=True)
+                for k in range(3, 3 + args.repeat):        # more warm runs, the codes alternating
+                    for code, (where, _) in codes.items():
+                        more = one_run(config, sets + extra, Path(tmp) / f"cache-{code}",
+                                       Path(tmp) / f"out-{code}{k}", where)
+                        _agree(name, path, [runs[code][0], more])
+                        rows.extend(_rows(name, path, sets + extra, code, codes[code][1], [more], k))
+                if args.repeat:
+                    for code in codes:
+                        warm = sorted(r["process_wall_s"] for r in rows if r["config"] == name
+                                      and r["path"] == path and r["code"] == code and r["run"] >= 2)
+                        print(f"{name} {path} {code}: warm runs {', '.join(f'{w:.2f}' for w in warm)} s, "
+                              f"median {statistics.median(warm):.2f} s", flush=True)
     return rows
 
 
