@@ -69,9 +69,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     scan_configs = [c for c in args.scan.split(",") if c]
     with contextlib.ExitStack() as stack:
-        codes = {"this": (ROOT, _head())}
-        if args.baseline:
-            codes = {"baseline": stack.enter_context(_worktree(args.baseline)), **codes}
+        codes = codes_to_time(stack, args.baseline)
         rows = _measure(args, scan_configs, codes)
     record = {"env": environment(), "paper_horizon_s": args.paper_horizon,
               "code": {k: rev for k, (_, rev) in codes.items()}, "repeat": args.repeat,
@@ -81,6 +79,17 @@ def main(argv=None) -> int:
                        "process_wall_s", "search_compile_s", "search_run_s", "evaluation_s"]))
     print(f"wrote {shown(path)}")
     return 0
+
+
+def codes_to_time(stack: contextlib.ExitStack, baseline: str | None) -> dict:
+    """{"baseline": (worktree of REV, short hash)} if baseline, then {"this": (ROOT, HEAD)}; the
+    worktree lives as long as `stack`. Each code's runs import that code (checked)."""
+    codes = {"this": (ROOT, _head())}
+    if baseline:
+        codes = {"baseline": stack.enter_context(_worktree(baseline)), **codes}
+    for where, _ in codes.values():
+        _check_imports(where)
+    return codes
 
 
 def _head() -> str:
@@ -143,8 +152,6 @@ def _rows(name: str, path: str, overrides: list[str], code: str, rev: str, runs:
 
 
 def _measure(args, scan_configs: list[str], codes: dict) -> list[dict]:
-    for where, _ in codes.values():
-        _check_imports(where)
     rows = []
     for name in args.configs.split(","):
         sets = [f"sim.horizon={args.paper_horizon}"] if name == "paper" else []

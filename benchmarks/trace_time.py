@@ -27,7 +27,7 @@ import tempfile
 from pathlib import Path
 
 from _common import environment, shown, table, write_record
-from second_run import _check_imports, _head, _worktree
+from second_run import codes_to_time
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -76,11 +76,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     cases = [c for c in args.cases.split(",") if c]
     with contextlib.ExitStack() as stack:
-        codes = {"this": (ROOT, _head())}
-        if args.baseline:
-            codes = {"baseline": stack.enter_context(_worktree(args.baseline)), **codes}
-        for where, _ in codes.values():
-            _check_imports(where)
+        codes = codes_to_time(stack, args.baseline)
         rows = []
         for k in range(1, args.repeat + 1):
             for case in cases:
