@@ -4,7 +4,7 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1 1n 2 3 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1 1n 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
@@ -14,7 +14,7 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1 1n 2 3 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1 1n 1t 2 3 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -41,6 +41,12 @@ t0=$(date +%s.%N)
 timeout $(left 230) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu-native --force --quiet \
   --set sim.executor=native 2>&1 | tail -3 | tee -a runs_gpu.log
 echo "paper.toml executor=native: process wall $(wall $t0) s" | tee -a runs_gpu.log
+save
+fi
+# 1t. issue 13: the Python part of building the GPU's search program (make_search + trace), which
+#     no cache saves: 1.0 s traced on the 2-core AMD EPYC (trace-time-cpu.json), on this host's CPU?
+if want 1t; then
+timeout $(left 240) python3 benchmarks/trace_time.py --cases gpu:paper --repeat 3 2>&1 | tail -5 | tee -a runs_gpu.log
 save
 fi
 # 2. issue 14: the robust protocol S = 64 x N = 30 x T = 500 x 10 s (9.6e9 arm-steps), goal <= 2 min;

@@ -93,8 +93,13 @@ def codes_to_time(stack: contextlib.ExitStack, baseline: str | None) -> dict:
 
 
 def _head() -> str:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                          text=True).stdout.strip() or "unknown"
+    """HEAD's short hash; $GIT_COMMIT where there is no git checkout (the device tool's copy)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True).stdout.strip()
+    except OSError:
+        head = ""
+    return head or os.environ.get("GIT_COMMIT", "unknown")
 
 
 @contextlib.contextmanager
