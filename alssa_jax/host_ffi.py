@@ -138,8 +138,11 @@ XLA_FFI_Error *alssa_bridge_rollout(XLA_FFI_CallFrame *cf) {
   if (!fn || !threads || threads->dtype != XLA_FFI_DataType_S64)
     return fail(cf, "alssa_jax: no C rollout registered under this key in this process");
   XLA_FFI_Buffer *in = cf->args.args[0], *out = cf->rets.rets[0];
-  int64_t rows = in->rank ? in->dims[0] : 1;
-  fn(rows, in->data, out->data, (int)*(int64_t *)threads->value);
+  if (in->rank < 1 || out->rank != in->rank || in->dtype != out->dtype)
+    return fail(cf, "alssa_jax: the C rollout takes (..., n_in) rows and returns (..., n_out)");
+  int64_t n_in = in->dims[in->rank - 1];
+  int64_t rows = n_in ? elements(in) / n_in : 0;          /* every leading axis: rows (vmap) */
+  if (rows) fn(rows, in->data, out->data, (int)*(int64_t *)threads->value);
   return NULL;
 }
 
@@ -247,14 +250,15 @@ def _relay_key(kind: str) -> str:
 
 
 def rollout_fn(key: str, pointer: int, keep: object, *, threads: int, n_out: int):
-    """packed (B, n_in) -> (B, n_out) in packed's dtype, through the C function at `pointer`
+    """packed (..., n_in) -> (..., n_out) in packed's dtype (every leading axis a row, as under
+    vmap), through the C function at `pointer`
     (``alssa_rollout``'s signature) registered under `key`, a name that is the same in every
     process for the same C; None where the bridge cannot be used (then use a callback)."""
     if not _register(key, pointer, keep):
         return None
 
     def call(packed):
-        out = jax.ShapeDtypeStruct((packed.shape[0], n_out), packed.dtype)
+        out = jax.ShapeDtypeStruct((*packed.shape[:-1], n_out), packed.dtype)
         return jax.ffi.ffi_call(ROLLOUT_TARGET, out, vmap_method="broadcast_all")(
             packed, key=key, threads=np.int64(threads))
 

@@ -163,3 +163,22 @@ def test_a_second_process_reuses_the_compiled_search(tmp_path):
     assert "jit_run" not in runs[0]["hits"]
     assert "jit_run" in runs[1]["hits"], runs[1]
     assert runs[0]["j"] == runs[1]["j"]
+
+
+@needs_bridge
+def test_the_c_rollout_under_vmap_equals_a_loop():
+    """vmap over the native metrics function: the FFI call gets (K, B, n_in) rows and answers for
+    every one of them, as a loop over K does."""
+    cfg = load_config(SMOKE, overrides=[*NATIVE, "sim.horizon=0.05"])
+    engine = alssa_jax.get_engine(cfg)
+    with engine.precision():
+        fn = engine.metrics_fn("alssa_rbftsm")
+        gains = engine.gains("alssa_rbftsm", np.random.default_rng(1).uniform(0.5, 2.5, (3, 4, 6)))
+        scen = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (3, 4, *np.shape(x))),
+                                      engine.scenario())
+        batched = jax.jit(jax.vmap(fn))(gains, scen)
+        for k in range(3):
+            one = jax.jit(fn)(jax.tree_util.tree_map(lambda x: x[k], gains),
+                              jax.tree_util.tree_map(lambda x: x[k], scen))
+            np.testing.assert_array_equal(batched.objective[k], one.objective)
+    assert np.all(np.isfinite(batched.objective))
