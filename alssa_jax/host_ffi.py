@@ -214,8 +214,8 @@ def _bridge() -> ctypes.CDLL | None:
 
 def available() -> bool:
     """Whether programs traced now can call the host through the bridge (a CPU program on one
-    device, and the bridge built and loaded); else the callers use Python callbacks. ALSSA_JAX_NO_FFI=1 turns it
-    off."""
+    device, and the bridge built and loaded); else the callers use Python callbacks.
+    ALSSA_JAX_NO_FFI=1 turns it off."""
     from ._platform import trace_platform
     from .sharding import current_mesh
 
@@ -282,8 +282,9 @@ def flag_fn(is_set):
 
     def call(t):
         out = jax.ShapeDtypeStruct((), jnp.bool_)
-        return jax.ffi.ffi_call(FLAG_TARGET, out, has_side_effect=True, vmap_method="broadcast_all")(
-            jnp.asarray(t, jnp.int32), key=key)
+        read_flag = jax.ffi.ffi_call(FLAG_TARGET, out, has_side_effect=True,
+                                     vmap_method="broadcast_all")
+        return read_flag(jnp.asarray(t, jnp.int32), key=key)
 
     return call
 

@@ -12,8 +12,8 @@ AVX-512), their transcendentals through glibc's libmvec; groups of W run over Op
 call enters a compiled CPU program as an XLA FFI custom call (`host_ffi`: the program holds no
 Python object, so JAX's persistent cache stores it and a second run does not compile it again),
 elsewhere (a GPU program, no FFI header) through `jax.pure_callback`; either way the search (one
-compiled loop) uses it like any executor. No -ffast-math: NaN and Inf keep their meaning (divergence detection
-relies on them). The emitted C and the shared object are kept in cache_dir().
+compiled loop) uses it like any executor. No -ffast-math: NaN and Inf keep their meaning
+(divergence detection relies on them). The emitted C and the shared object are kept in cache_dir().
 
 Public API
 ----------
@@ -218,8 +218,9 @@ def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lane
         batch = leaves[0].shape[0]
         packed = jnp.concatenate([jnp.broadcast_to(x, (batch, *shape)).reshape(batch, -1)
                                   for x, shape in zip(leaves, in_shapes)], axis=1)
-        call = host_ffi.rollout_fn(native.path.stem, ctypes.cast(native.lib[SYMBOL], ctypes.c_void_p).value,
-                                   native.lib, threads=native.threads, n_out=native.n_out)
+        pointer = ctypes.cast(native.lib[SYMBOL], ctypes.c_void_p).value
+        call = host_ffi.rollout_fn(native.path.stem, pointer, native.lib, threads=native.threads,
+                                   n_out=native.n_out)
         if call is not None:             # a CPU program: an FFI call, so the program can be cached
             out = call(packed)
         else:

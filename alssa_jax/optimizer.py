@@ -480,7 +480,8 @@ def median_inf(x):
 
 def _stop_reader(stop) -> Callable:
     """t -> the host flag ``stop.is_set()`` after iteration t (an unbatched bool scalar): an XLA
-    FFI call in a CPU program (which JAX's persistent cache can then store), else ``io_callback``."""
+    FFI call in a CPU program (which JAX's persistent cache can then store), else
+    ``io_callback``."""
     call = host_ffi.flag_fn(stop.is_set)
     if call is not None:
         return call

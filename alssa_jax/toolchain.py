@@ -148,8 +148,9 @@ def compile_c(source: str, include_dirs: tuple[str, ...] = ()) -> tuple[Path, fl
         src.write_text(source)
         out = tmp / "rollout.so"
         # its own session: a Ctrl-C reaches alssa-tune alone, which then stops the build itself
-        proc = subprocess.Popen([cc, *CFLAGS, *includes, "-o", str(out), str(src), "-lm"], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, start_new_session=True)
+        proc = subprocess.Popen([cc, *CFLAGS, *includes, "-o", str(out), str(src), "-lm"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
         with _BUILDS_LOCK:
             _BUILDS[id(proc)] = (proc, tmp)
             if _STOPPED:                             # exiting: this build is not wanted
