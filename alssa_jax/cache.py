@@ -22,8 +22,10 @@ enable_compilation_cache() -> Path | None   JAX's persistent cache at root/jax (
 
 from __future__ import annotations
 
+import atexit
 import functools
 import os
+import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -46,7 +48,10 @@ _WARNED: set[str] = set()
 
 @functools.lru_cache(maxsize=None)
 def _fallback(name: str) -> Path:
-    return Path(tempfile.mkdtemp(prefix=f"alssa_jax-{name}-"))
+    """A temporary directory for `name`, this process's, removed when it exits (atexit)."""
+    path = Path(tempfile.mkdtemp(prefix=f"alssa_jax-{name}-"))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
 
 
 def writable_dir(name: str) -> Path:

@@ -37,6 +37,7 @@ import stat
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 from ._platform import cpu_name
@@ -200,6 +201,13 @@ class _PipeSafe:
         return getattr(self._stream, name)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning during a run as one line, `alssa-tune: warning: ...` (not Python's file:line and
+    source line)."""
+    with contextlib.suppress(OSError, ValueError):
+        (file or sys.stderr).write(f"alssa-tune: warning: {message}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     # alssa-tune renders nothing with MuJoCo: without this, `import mujoco` loads glfw, whose
     # import runs a Python subprocess (a library version check) that costs 0.3 s and, when a
@@ -209,11 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     state = _RunState()
     streams = sys.stdout, sys.stderr
     sys.stdout, sys.stderr = _PipeSafe(sys.stdout), _PipeSafe(sys.stderr)
+    show_warning, warnings.showwarning = warnings.showwarning, _show_warning
     previous = _install_handlers(state)     # from here on a signal only sets state.stop
     try:
         return _main(args, state)
     finally:
         sys.stdout, sys.stderr = streams
+        warnings.showwarning = show_warning
         if state.stop.is_set() and previous:
             # interrupted and cleaned up: the process is about to exit; a late second signal must
             # not kill it during interpreter shutdown (which resets Python handlers, not SIG_IGN)

@@ -19,7 +19,7 @@ EXPECTED = {"config.toml", "result.json", "history.csv", "tables.md", "torques.p
 
 
 def _cli(*args, **kw):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**kw.pop("env", os.environ), "PYTHONPATH": str(ROOT)}
     return subprocess.run([sys.executable, "-m", "alssa_jax.cli", *args], capture_output=True,
                           text=True, env=env, cwd=kw.pop("cwd", ROOT), timeout=kw.pop("timeout", 300), **kw)
 
@@ -219,3 +219,21 @@ def test_estimate_uses_the_native_rate_of_the_hosts_vector_width(monkeypatch, la
     assert cli._cpu_rate(SimpleNamespace(precision="float64", **native)) == rate64
     scan = SimpleNamespace(backend="chain", executor="scan", precision="float32")
     assert cli._cpu_rate(scan) == cli.CPU_ARM_STEPS_PER_S[("chain", "scan", "float32")]
+
+
+def test_an_unusable_cache_is_one_warning_line_and_leaves_no_temporary_folder(tmp_path):
+    """ALSSA_JAX_CACHE under a file: one `alssa-tune: warning:` line (not Python's file:line and
+    source line), the run goes on, and the temporary folders it used instead are gone at exit."""
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    env = {**os.environ, "ALSSA_JAX_CACHE": str(blocker / "cache"), "TMPDIR": str(scratch)}
+    proc = _cli("--config", str(SMOKE), "--out", str(tmp_path / "run"), "--quiet",
+                "--set", "search.iterations=2", "--set", "sim.horizon=0.05", env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    warned = [line for line in proc.stderr.splitlines() if "cannot be used" in line]
+    assert len(warned) == 1 and warned[0].startswith("alssa-tune: warning: alssa_jax: cache directory")
+    assert "UserWarning" not in proc.stderr and "writable_dir(" not in proc.stderr
+    assert {p.name for p in (tmp_path / "run").iterdir()} == EXPECTED
+    assert list(scratch.iterdir()) == []
