@@ -109,11 +109,33 @@ class Progress:
         stream.flush()
 
 
+def _traced_once(evaluate: Callable) -> Callable:
+    """evaluate, traced to a jaxpr once per input shape and dtype and replayed after that.
+
+    The search traces it twice or more with the same input (the base trace of the custom_vmap
+    below, then its rule, once per pass of the while loop's batching fixpoint) under trace
+    contexts that differ (the abstract mesh), so jit's own trace cache misses; each miss traced
+    the rollout again (0.3-1 s). evaluate must close over no tracer (the engine's constants)."""
+    from jax.extend.core import jaxpr_as_fun       # 27 ms to import: only where a search is built
+
+    traced: dict[tuple, tuple] = {}
+
+    def replay(x):
+        key = (x.shape, jnp.dtype(x.dtype))
+        if key not in traced:
+            closed, out_shape = jax.make_jaxpr(evaluate, return_shape=True)(x)
+            traced[key] = jaxpr_as_fun(closed), jax.tree_util.tree_structure(out_shape)
+        fn, tree = traced[key]
+        return jax.tree_util.tree_unflatten(tree, fn(x))
+
+    return replay
+
+
 def _one_batch_under_vmap(evaluate: Callable) -> Callable:
     """evaluate (B, D) -> pytree with leading axis B, which under vmap over runs evaluates the
     K x B candidates as ONE (K*B, D) batch (one kernel launch, one sharded batch) instead of a
     batched evaluation."""
-    fn = jax.custom_batching.custom_vmap(evaluate)
+    fn = jax.custom_batching.custom_vmap(_traced_once(evaluate))
 
     @fn.def_vmap
     def _rule(axis_size, in_batched, x):
