@@ -34,8 +34,14 @@ from _common import environment, shown, table, write_record
 ROOT = Path(__file__).resolve().parent.parent
 
 
+def python_path(code: Path) -> str:
+    """PYTHONPATH with `code` first: its alssa_jax, then the caller's entries (the device tool's
+    wheels folder, for one)."""
+    return os.pathsep.join([str(code), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))])
+
+
 def one_run(config: Path, sets: list[str], cache: Path, out: Path, code: Path = ROOT) -> dict:
-    env = {**os.environ, "ALSSA_JAX_CACHE": str(cache), "PYTHONPATH": str(code)}
+    env = {**os.environ, "ALSSA_JAX_CACHE": str(cache), "PYTHONPATH": python_path(code)}
     cmd = [sys.executable, "-m", "alssa_jax.cli", "--config", str(config), "--out", str(out),
            "--quiet", *(x for s in sets for x in ("--set", s))]
     t0 = time.perf_counter()
@@ -123,7 +129,7 @@ def _check_imports(code: Path) -> None:
     """one_run's environment (PYTHONPATH = code, run from another folder) imports code's alssa_jax."""
     with tempfile.TemporaryDirectory() as tmp:
         imported = subprocess.run([sys.executable, "-c", "import alssa_jax; print(alssa_jax.__file__)"],
-                                  env={**os.environ, "PYTHONPATH": str(code)}, capture_output=True,
+                                  env={**os.environ, "PYTHONPATH": python_path(code)}, capture_output=True,
                                   text=True, cwd=tmp).stdout.strip()
     if Path(imported).resolve().parent.parent != code.resolve():
         raise SystemExit(f"second_run.py: the runs would import {imported}, not the code in {code}")

@@ -27,7 +27,7 @@ import tempfile
 from pathlib import Path
 
 from _common import environment, shown, table, write_record
-from second_run import codes_to_time
+from second_run import codes_to_time, python_path
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -58,7 +58,7 @@ print(json.dumps({"resolved": resolution.line(), "make_s": t1 - t0, "trace_s": t
 def one(case: str, code: Path) -> dict:
     platform, config, *rest = case.split(":")
     sets = [f"sim.executor={rest[0]}"] if rest else []
-    env = {**os.environ, "PYTHONPATH": str(code)}
+    env = {**os.environ, "PYTHONPATH": python_path(code)}
     with tempfile.TemporaryDirectory() as tmp:   # not the repository: `-c` puts cwd on sys.path
         out = subprocess.run([sys.executable, "-c", PROBE, platform,
                               str(ROOT / "configs" / f"{config}.toml"), *sets],
