@@ -736,8 +736,8 @@ def _precompile_trajectories(evaluator, names, *, side_by_side: bool) -> threadi
     thread a controller: XLA and the C compiler run without the GIL, so they overlap (three
     took 6.5 s side by side against 7.9 s one after another on a 2-core CPU, paper.toml's scan
     trajectories; the native C ones 7.0 s against 8.5 s on this 2-core AMD EPYC, empty caches);
-    else (beside a CPU search) one after another, to leave the search its cores. A failure is
-    left for the real call to report."""
+    else (beside a CPU search) one after another, to leave the search its cores. Then it imports
+    matplotlib for the figures (report.preload). A failure is left for the real call to report."""
     def one(name):
         try:
             evaluator.compile_trajectory(name)
@@ -748,13 +748,17 @@ def _precompile_trajectories(evaluator, names, *, side_by_side: bool) -> threadi
         if not side_by_side:
             for name in names:
                 one(name)
-            return
-        threads = [threading.Thread(target=one, args=(name,), name=f"alssa-tune-compile-{name}",
-                                    daemon=True) for name in names]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join()
+        else:
+            threads = [threading.Thread(target=one, args=(name,), name=f"alssa-tune-compile-{name}",
+                                        daemon=True) for name in names]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+        # then matplotlib for the figures (0.4-0.5 s of import), still during a long search
+        with contextlib.suppress(Exception):
+            from .report import preload
+            preload()
 
     thread = threading.Thread(target=work, name="alssa-tune-precompile", daemon=True)
     thread.start()

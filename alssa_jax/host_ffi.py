@@ -187,7 +187,7 @@ def _build() -> ctypes.CDLL:
     header = Path(include, "xla", "ffi", "api", "c_api.h").read_bytes()
     # the header's hash in the source: compile_c's cache key is the toolchain and the source
     source = f"/* c_api.h sha256 {hashlib.sha256(header).hexdigest()} */\n" + C_SOURCE
-    path, _ = compile_c(source, include_dirs=(include,))
+    path, _ = compile_c(source, include_dirs=(include,), name="ffi-bridge")
     lib = ctypes.CDLL(str(path))
     lib.alssa_bridge_register.argtypes = [ctypes.c_char_p, ctypes.c_void_p]
     lib.alssa_bridge_register.restype = ctypes.c_int

@@ -124,6 +124,13 @@ def _series(traj: Trajectory, key: str) -> np.ndarray:
     return getattr(traj, key)
 
 
+def preload() -> None:
+    """Import what the figures are drawn with (matplotlib's Figure and Agg canvas, 0.4-0.5 s):
+    alssa-tune does it in its precompile thread, while the search runs."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401
+    from matplotlib.figure import Figure  # noqa: F401
+
+
 def _figure(**kw):
     """A matplotlib Figure on its own Agg canvas (no pyplot state, no backend switch)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg

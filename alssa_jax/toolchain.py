@@ -122,11 +122,12 @@ def _sweep_stale_builds(directory: Path) -> None:
             pass                                     # alive (another user's): leave it
 
 
-def compile_c(source: str, include_dirs: tuple[str, ...] = ()) -> tuple[Path, float]:
+def compile_c(source: str, include_dirs: tuple[str, ...] = (), *,
+              name: str = "rollout") -> tuple[Path, float]:
     """The shared object of `source` (built with CFLAGS and `-I` each of include_dirs), compiled
     into cache_dir() unless already there: whole or not at all, the build killed by stop_builds.
     A source that includes headers from include_dirs names their content (e.g. a hash in a
-    comment): the cache key is the toolchain and the source.
+    comment): the cache key is the toolchain and the source. The files are <name>-<key>.so / .c.
 
     Returns (path, seconds spent compiling; 0.0 for a cache hit).
     """
@@ -134,7 +135,7 @@ def compile_c(source: str, include_dirs: tuple[str, ...] = ()) -> tuple[Path, fl
     includes = [arg for d in include_dirs for arg in ("-I", str(d))]
     key = hashlib.sha256("\n".join([_toolchain_id(cc), *includes, source]).encode()).hexdigest()[:32]
     directory = cache_dir()
-    so = directory / f"rollout-{key}.so"
+    so = directory / f"{name}-{key}.so"
     if so.exists():
         return so, 0.0
     directory.mkdir(parents=True, exist_ok=True)
@@ -167,7 +168,7 @@ def compile_c(source: str, include_dirs: tuple[str, ...] = ()) -> tuple[Path, fl
         if proc.returncode != 0:
             tail = (stderr or stdout).strip().splitlines()[-5:]
             raise RuntimeError(f"C build: {cc} failed ({proc.returncode}): " + " | ".join(tail))
-        (directory / f"rollout-{key}.c").write_text(source)
+        (directory / f"{name}-{key}.c").write_text(source)
         os.replace(out, so)                      # atomic: concurrent builders agree
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
