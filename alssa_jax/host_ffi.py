@@ -249,11 +249,21 @@ def _relay_key(kind: str) -> str:
     return f"{kind}-{next(_RELAY_IDS)}"
 
 
+def _register_callback(kind: str, ctype, fn) -> str | None:
+    """fn wrapped as a ctypes callback of type `ctype` and registered under a new relay key
+    (returned); None where the bridge cannot be used."""
+    callback = ctype(fn)
+    key = _relay_key(kind)
+    if not _register(key, ctypes.cast(callback, ctypes.c_void_p).value, callback):
+        return None
+    return key
+
+
 def rollout_fn(key: str, pointer: int, keep: object, *, threads: int, n_out: int):
     """packed (..., n_in) -> (..., n_out) in packed's dtype (every leading axis a row, as under
-    vmap), through the C function at `pointer`
-    (``alssa_rollout``'s signature) registered under `key`, a name that is the same in every
-    process for the same C; None where the bridge cannot be used (then use a callback)."""
+    vmap), through the C function at `pointer` (``alssa_rollout``'s signature) registered under
+    `key`, a name that is the same in every process for the same C; None where the bridge cannot
+    be used (then use a callback)."""
     if not _register(key, pointer, keep):
         return None
 
@@ -275,9 +285,8 @@ def flag_fn(is_set):
         except Exception:
             return 0
 
-    callback = _FLAG_CALLBACK(read)
-    key = _relay_key("flag")
-    if not _register(key, ctypes.cast(callback, ctypes.c_void_p).value, callback):
+    key = _register_callback("flag", _FLAG_CALLBACK, read)
+    if key is None:
         return None
 
     def call(t):
@@ -299,9 +308,8 @@ def report_fn(fn):
         except Exception:
             pass
 
-    callback = _REPORT_CALLBACK(report)
-    key = _relay_key("report")
-    if not _register(key, ctypes.cast(callback, ctypes.c_void_p).value, callback):
+    key = _register_callback("report", _REPORT_CALLBACK, report)
+    if key is None:
         return None
 
     def call(t, value) -> None:

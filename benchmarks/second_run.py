@@ -135,13 +135,18 @@ def _check_imports(code: Path) -> None:
         raise SystemExit(f"second_run.py: the runs would import {imported}, not the code in {code}")
 
 
-def _warm_medians(rows: list[dict]) -> dict:
-    """{"config path code": median process wall of runs 2, 3, ...} (the warm runs)."""
+def _warm_runs(rows: list[dict]) -> dict[str, list[float]]:
+    """{"config path code": the process walls of runs 2, 3, ... (the warm runs), sorted}."""
     groups: dict[str, list[float]] = {}
     for r in rows:
         if r["run"] >= 2:
             groups.setdefault(f"{r['config']} {r['path']} {r['code']}", []).append(r["process_wall_s"])
-    return {k: statistics.median(v) for k, v in groups.items()}
+    return {k: sorted(v) for k, v in groups.items()}
+
+
+def _warm_medians(rows: list[dict]) -> dict:
+    """{"config path code": median process wall of the warm runs}."""
+    return {k: statistics.median(v) for k, v in _warm_runs(rows).items()}
 
 
 def _agree(name: str, path: str, runs: list[dict]) -> None:
@@ -187,11 +192,11 @@ def _measure(args, scan_configs: list[str], codes: dict) -> list[dict]:
                         _agree(name, path, [runs[code][0], more])
                         rows.extend(_rows(name, path, sets + extra, code, codes[code][1], [more], k))
                 if args.repeat:
+                    warm = _warm_runs(rows)
                     for code in codes:
-                        warm = sorted(r["process_wall_s"] for r in rows if r["config"] == name
-                                      and r["path"] == path and r["code"] == code and r["run"] >= 2)
-                        print(f"{name} {path} {code}: warm runs {', '.join(f'{w:.2f}' for w in warm)} s, "
-                              f"median {statistics.median(warm):.2f} s", flush=True)
+                        runs_s = warm[f"{name} {path} {code}"]
+                        print(f"{name} {path} {code}: warm runs {', '.join(f'{w:.2f}' for w in runs_s)} s, "
+                              f"median {statistics.median(runs_s):.2f} s", flush=True)
     return rows
 
 

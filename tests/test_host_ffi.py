@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import alssa_jax
-from alssa_jax import host_ffi, native_rollout, optimizer, search
+from alssa_jax import host_ffi, native_rollout, search
 from alssa_jax.config import load_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -117,7 +117,7 @@ def test_an_unregistered_key_is_a_clear_error():
         jax.block_until_ready(jax.jit(call)(jnp.int32(0)))
 
 
-def test_unavailable_off_the_cpu(monkeypatch):
+def test_unavailable_off_the_cpu():
     from alssa_jax import _platform
 
     with _platform.building_for("gpu"):
