@@ -8,8 +8,9 @@ uses a temporary directory for this process (nothing is then reused by the next 
 JAX's persistent cache (root/jax) stores compiled XLA executables by the hash of their HLO, the
 flags and the device, if they took at least MIN_COMPILE_SECONDS to compile; it cannot store one
 that holds a Python host callback. On the CPU the search loop's host calls (native C rollouts,
-progress bar, stop flag) are XLA FFI calls (`host_ffi`), so it stores the search too; a GPU
-program's host calls stay Python callbacks and its search loop is compiled anew each run. On a GPU,
+progress bar, stop flag) are XLA FFI calls (`host_ffi`), so it stores the search too; on a CUDA
+GPU the progress bar and stop flag are FFI calls as well once `host_ffi`'s check passed there
+(else Python callbacks, and the search loop is compiled anew each run). On a GPU,
 XLA's kernel cache file (root/jax/xla_gpu_kernel_cache_file) also keeps every compiled kernel,
 the one-kernel rollout's Triton kernel included, which the search executable reuses.
 
@@ -92,8 +93,8 @@ def enable_compilation_cache() -> Path | None:
             jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECONDS)
             # XLA:GPU's kernel cache file too (jax's default keeps only the autotune cache): the
             # one-kernel rollout's Triton compile goes through XLA's kernel reuse cache, so a
-            # second run skips it even for the search, whose executable (host callbacks) JAX
-            # cannot store. No effect on a CPU.
+            # second run skips it even for a search whose executable JAX cannot store (one with
+            # Python host callbacks: host_ffi). No effect on a CPU.
             jax.config.update("jax_persistent_cache_enable_xla_caches", "all")
     _ENABLED.append(directory)
     return directory

@@ -540,6 +540,7 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
     import jax
     import numpy as np
 
+    from . import host_ffi
     from .auto import evaluation_config, resolve
     from .config import to_toml
     from .report import (heldout_markdown, label, optimizer_comparison, pareto_markdown,
@@ -641,6 +642,7 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
         "population": cfg.search.population, "iterations": cfg.search.iterations,
         "horizon": cfg.sim.horizon, "dt": cfg.sim.dt, "precision": cfg.sim.precision,
         "resolved": resolution.as_dict(),          # the search's [sim] path and why
+        "host_calls": host_ffi.summary(),          # FFI calls (cacheable) or Python callbacks
         "evaluation": {k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
         "runs": runs, "optimizer_summary": comparison,
         "refinement": refine_record(main.refinement, main.gain_names),

@@ -480,8 +480,8 @@ def median_inf(x):
 
 def _stop_reader(stop) -> Callable:
     """t -> the host flag ``stop.is_set()`` after iteration t (an unbatched bool scalar): an XLA
-    FFI call in a CPU program (which JAX's persistent cache can then store), else
-    ``io_callback``."""
+    FFI call in a CPU or CUDA program (which JAX's persistent cache can then store; see
+    :mod:`alssa_jax.host_ffi`), else ``io_callback``."""
     call = host_ffi.flag_fn(stop.is_set)
     if call is not None:
         return call
@@ -491,7 +491,7 @@ def _stop_reader(stop) -> Callable:
 
 def _reporter(progress) -> Callable:
     """report(t, best) calling the host's ``progress(int(t), float(best))`` for each element of
-    best: an XLA FFI call in a CPU program, else ``jax.debug.callback``."""
+    best: an XLA FFI call in a CPU or CUDA program, else ``jax.debug.callback``."""
     call = host_ffi.report_fn(progress)
     if call is not None:
         return call
@@ -523,7 +523,7 @@ def minimize(
     lower, upper: (D,) arrays or matching pytrees (see :func:`flat_bounds`).
     params: strategy hyperparameters (default ``strategy.default_params``).
     progress: optional host function ``progress(iteration, best)`` called from
-        inside the compiled loop (an XLA FFI call on the CPU, else ``jax.debug.callback``:
+        inside the compiled loop (an XLA FFI call on the CPU or a CUDA GPU, else ``jax.debug.callback``:
         see :mod:`alssa_jax.host_ffi`) after every
         ``progress_every``-th iteration and after the last one.  Under ``vmap`` it
         is called once per batch member, in order.

@@ -3,7 +3,8 @@ rollouts -> tell, one compiled `lax.while_loop`).
 
 K independent runs (seeds) share each iteration's batch: the K x N candidates are evaluated as one
 batch of metrics-only rollouts, the optimiser states are vmapped over K. Progress reaches the host
-from inside the compiled loop through `jax.debug.callback`; a host stop flag (`run_search(stop=)`)
+from inside the compiled loop through a host call (`alssa_jax.host_ffi`: an XLA FFI call where it can
+be, else `jax.debug.callback`); a host stop flag (`run_search(stop=)`)
 is read after every iteration and ends the loop early.
 """
 

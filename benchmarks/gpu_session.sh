@@ -4,7 +4,7 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1 1n 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1f 1 1n 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
@@ -14,7 +14,7 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1 1n 1t 2 3 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1f 1 1n 1t 2 3 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -22,6 +22,20 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 echo "host cores: $(nproc)  commit: ${GIT_COMMIT:-$(cat .git-commit 2>/dev/null || echo unknown)}  stages: $STAGES" | tee -a runs_gpu.log
 mkdir -p runs
 export ALSSA_JAX_CACHE=$PWD/runs/cache
+# 1f. issue 13 item 4: whether GPU programs call the host through the FFI bridge's CUDA handlers
+#     (then JAX's persistent cache can store the search: stage 1's second run compiles nothing), or
+#     why they keep Python callbacks (host_ffi._check_cuda failed)
+#     (a crash or a failed check: the stages after it run with ALSSA_JAX_NO_FFI=1, as before the bridge)
+if want 1f; then
+timeout $(left 25) python3 -c "
+from alssa_jax import host_ffi, _platform
+with _platform.building_for('gpu'):
+    print('GPU host calls:', 'ffi' if host_ffi.available() else host_ffi.unavailable_reason())
+" > runs/ffi-check.log 2>&1; echo "exit $?" >> runs/ffi-check.log
+tail -4 runs/ffi-check.log | tee -a runs_gpu.log
+grep -q "^GPU host calls: ffi" runs/ffi-check.log || { export ALSSA_JAX_NO_FFI=1; echo "ALSSA_JAX_NO_FFI=1 from here" | tee -a runs_gpu.log; }
+save
+fi
 # 1. issue 13: the paper's protocol through the CLI with NO overrides (sim.* = "auto": kernel, float32
 #    search, float64 evaluation), cold and then a second run of the same config (<= 20 s / <= 12 s)
 if want 1; then

@@ -31,6 +31,8 @@ def _bridge_asked_afresh(monkeypatch):
     """A test before this one (same worker) may have hidden the C compiler when the bridge was
     first asked for; the process then keeps the failure. Ask again here."""
     monkeypatch.setattr(host_ffi, "_FAILED", None)
+    monkeypatch.setattr(host_ffi, "_CUDA_OK", None)
+    monkeypatch.setattr(host_ffi, "_CUDA_FAILED", None)
 
 
 def _loop(flag, report, x, n=5):
@@ -117,13 +119,87 @@ def test_an_unregistered_key_is_a_clear_error():
         jax.block_until_ready(jax.jit(call)(jnp.int32(0)))
 
 
-def test_unavailable_off_the_cpu():
+def test_a_gpu_program_without_a_cuda_gpu_keeps_the_callbacks(monkeypatch):
     from alssa_jax import _platform
 
+    monkeypatch.setattr(host_ffi, "_CUDA_OK", None)
+    monkeypatch.setattr(host_ffi.ctypes, "CDLL", _no_cuda_driver(host_ffi.ctypes.CDLL))
     with _platform.building_for("gpu"):
         assert not host_ffi.available()
         assert host_ffi.flag_fn(lambda: False) is None
         assert host_ffi.report_fn(print) is None
+        assert "libcuda.so.1" in host_ffi.unavailable_reason()
+
+
+def _no_cuda_driver(real_cdll):
+    def cdll(name, *args, **kwargs):
+        if name == "libcuda.so.1":
+            raise OSError("libcuda.so.1: cannot open shared object file")
+        return real_cdll(name, *args, **kwargs)
+
+    return cdll
+
+
+@needs_bridge
+def test_the_cuda_check_program_passes_through_the_cpu_handlers(monkeypatch):
+    """_check_cuda's program and expected values, run where its FFI calls reach the CPU handlers
+    (its device made the CPU): a check that a correct handler passes, and a wrong one fails."""
+    real_devices = jax.devices
+    monkeypatch.setattr(jax, "devices", lambda *_: real_devices("cpu"))
+    assert host_ffi._bridge() is not None
+    host_ffi._check_cuda()                                 # raises on any difference
+
+    class WrongReport:                                     # a report that drops the 2nd element
+        def __init__(self, ctype):
+            self.ctype = ctype
+
+        def __call__(self, fn):
+            return self.ctype(lambda t, v: fn(t, v) if v not in (5.0, 7.5) else None)
+
+    monkeypatch.setattr(host_ffi, "_REPORT_CALLBACK", WrongReport(host_ffi._REPORT_CALLBACK))
+    with pytest.raises(RuntimeError, match="the CUDA flag and report gave"):
+        host_ffi._check_cuda()
+
+
+@needs_bridge
+def test_the_cuda_handlers_fail_cleanly_without_driver_or_stream():
+    """The CUDA handlers registered as CPU targets: without the driver functions, then without a
+    CUDA stream (a CPU call has none), each is one clear error and nothing is touched."""
+    import ctypes
+
+    lib = host_ffi._bridge()
+    assert lib is not None
+    for name, symbol in (("alssa_test_flag_cuda", lib.alssa_bridge_flag_cuda),
+                         ("alssa_test_report_cuda", lib.alssa_bridge_report_cuda)):
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(symbol), platform="cpu")
+    host_ffi._register_callback("test-flag", host_ffi._FLAG_CALLBACK, lambda: 1)
+    host_ffi._register_callback("test-report", host_ffi._REPORT_CALLBACK, lambda t, v: None)
+
+    def flag(t):
+        return jax.ffi.ffi_call("alssa_test_flag_cuda", jax.ShapeDtypeStruct((), jnp.bool_),
+                                has_side_effect=True)(t, key="test-flag")
+
+    def report(t, v):
+        jax.ffi.ffi_call("alssa_test_report_cuda", (), has_side_effect=True)(t, v, key="test-report")
+        return v
+
+    def set_driver(pointer, keep):
+        for name in host_ffi.CUDA_FUNCTIONS:
+            assert host_ffi._set_slot(f"cuda:{name}", pointer, keep)
+
+    calls = ((flag, (jnp.int32(0),)), (report, (jnp.zeros(2, jnp.int32), jnp.ones(2))))
+    succeed = ctypes.CFUNCTYPE(ctypes.c_int)(lambda: 0)     # never called: no stream comes first
+    try:
+        set_driver(0, None)                                 # NULL: as in a process without them
+        for fn, args in calls:
+            with pytest.raises(Exception, match="CUDA driver functions are not registered"):
+                jax.block_until_ready(jax.jit(fn)(*args))
+        set_driver(ctypes.cast(succeed, ctypes.c_void_p).value, succeed)
+        for fn, args in calls:
+            with pytest.raises(Exception, match="XLA gave this call no CUDA stream"):
+                jax.block_until_ready(jax.jit(fn)(*args))
+    finally:
+        set_driver(0, None)       # the next _cuda() (asked afresh) registers the real ones again
 
 
 _SECOND_PROCESS = textwrap.dedent("""
