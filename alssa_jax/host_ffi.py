@@ -161,19 +161,32 @@ XLA_FFI_Error *alssa_bridge_flag(XLA_FFI_CallFrame *cf) {
   return NULL;
 }
 
+/* the report's callback and its (t, value) buffers, checked: NULL, else the call's error */
+static XLA_FFI_Error *report_args(XLA_FFI_CallFrame *cf, report_fn *fn, XLA_FFI_Buffer **t,
+                                  XLA_FFI_Buffer **v) {
+  *fn = (report_fn)target(cf, 2, 0);
+  if (!*fn) return fail(cf, "alssa_jax: no report registered under this key in this process");
+  *t = cf->args.args[0];
+  *v = cf->args.args[1];
+  if ((*t)->dtype != XLA_FFI_DataType_S32 || elements(*t) != elements(*v)
+      || ((*v)->dtype != XLA_FFI_DataType_F32 && (*v)->dtype != XLA_FFI_DataType_F64))
+    return fail(cf, "alssa_jax: report takes int32 iterations and float values of one shape");
+  return NULL;
+}
+
+static void report_each(report_fn fn, const int32_t *ts, const void *vs, int64_t n, int f64) {
+  for (int64_t i = 0; i < n; i++)
+    fn(ts[i], f64 ? ((const double *)vs)[i] : ((const float *)vs)[i]);
+}
+
 XLA_FFI_Error *alssa_bridge_report(XLA_FFI_CallFrame *cf) {
   if (answered(cf)) return NULL;
-  report_fn fn = (report_fn)target(cf, 2, 0);
-  if (!fn) return fail(cf, "alssa_jax: no report registered under this key in this process");
-  XLA_FFI_Buffer *t = cf->args.args[0], *v = cf->args.args[1];
-  int64_t n = elements(v);
-  if (t->dtype != XLA_FFI_DataType_S32 || elements(t) != n
-      || (v->dtype != XLA_FFI_DataType_F32 && v->dtype != XLA_FFI_DataType_F64))
-    return fail(cf, "alssa_jax: report takes int32 iterations and float values of one shape");
-  for (int64_t i = 0; i < n; i++)
-    fn(((int32_t *)t->data)[i], v->dtype == XLA_FFI_DataType_F64 ? ((double *)v->data)[i]
-                                                                  : ((float *)v->data)[i]);
-  return NULL;
+  report_fn fn;
+  XLA_FFI_Buffer *t, *v;
+  XLA_FFI_Error *error = report_args(cf, &fn, &t, &v);
+  if (!error)
+    report_each(fn, t->data, v->data, elements(v), v->dtype == XLA_FFI_DataType_F64);
+  return error;
 }
 
 /* The same two calls in CUDA programs: the buffers are device memory, copied on XLA's stream
@@ -255,14 +268,11 @@ XLA_FFI_Error *alssa_bridge_flag_cuda(XLA_FFI_CallFrame *cf) {
 
 XLA_FFI_Error *alssa_bridge_report_cuda(XLA_FFI_CallFrame *cf) {
   if (answered(cf)) return NULL;
-  report_fn fn = (report_fn)target(cf, 2, 0);
-  if (!fn) return fail(cf, "alssa_jax: no report registered under this key in this process");
-  XLA_FFI_Buffer *t = cf->args.args[0], *v = cf->args.args[1];
+  report_fn fn;
+  XLA_FFI_Buffer *t, *v;
+  XLA_FFI_Error *error = report_args(cf, &fn, &t, &v);
   int64_t n = elements(v);
-  if (t->dtype != XLA_FFI_DataType_S32 || elements(t) != n
-      || (v->dtype != XLA_FFI_DataType_F32 && v->dtype != XLA_FFI_DataType_F64))
-    return fail(cf, "alssa_jax: report takes int32 iterations and float values of one shape");
-  if (n == 0) return NULL;
+  if (error || n == 0) return error;
   size_t width = v->dtype == XLA_FFI_DataType_F64 ? 8 : 4;
   int32_t *ts = malloc((size_t)n * 4);
   char *vs = malloc((size_t)n * width);
@@ -275,9 +285,7 @@ XLA_FFI_Error *alssa_bridge_report_cuda(XLA_FFI_CallFrame *cf) {
       why = "alssa_jax: copying the report from the GPU failed";
     cuda_end(&c);
   }
-  if (!why)
-    for (int64_t i = 0; i < n; i++)
-      fn(ts[i], width == 8 ? ((double *)vs)[i] : ((float *)vs)[i]);
+  if (!why) report_each(fn, ts, vs, n, width == 8);
   free(ts);
   free(vs);
   return why ? fail(cf, why) : NULL;

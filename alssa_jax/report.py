@@ -158,7 +158,8 @@ def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None,
         reference.append(ax.plot([], [], "k--", lw=1.2, label="reference")[0])
         for name, tr in trajs.items():
             lines[name, j] = ax.plot(tr.t, tr.q[:, j], lw=0.9, label=label(name))[0]
-        ax.set_title(f"({'abcdef'[j]}) Joint {j + 1}", fontsize=9)
+        # y given: matplotlib skips its search for a title position (the same pixels)
+        ax.set_title(f"({'abcdef'[j]}) Joint {j + 1}", fontsize=9, y=1.0)
         ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
