@@ -149,6 +149,12 @@ def test_the_cuda_check_program_passes_through_the_cpu_handlers(monkeypatch):
     assert host_ffi._bridge() is not None
     host_ffi._check_cuda()                                 # raises on any difference
 
+    def traced(x):                         # where it runs: while a vmapped search is traced
+        host_ffi._check_cuda()
+        return 2 * x
+
+    np.testing.assert_array_equal(jax.jit(jax.vmap(jax.jit(traced)))(jnp.ones(2)), [2.0, 2.0])
+
     class WrongReport:                                     # a report that drops the 2nd element
         def __init__(self, ctype):
             self.ctype = ctype
