@@ -379,6 +379,26 @@ def _check_cuda() -> None:
         raise RuntimeError(f"the CUDA flag and report gave {got}, not {want}")
 
 
+def _register_cuda_targets() -> None:
+    """The flag and report targets for CUDA programs: the bridge's CUDA handlers."""
+    for name, symbol in ((FLAG_TARGET, _BRIDGE.alssa_bridge_flag_cuda),
+                         (REPORT_TARGET, _BRIDGE.alssa_bridge_report_cuda)):
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(symbol), platform="CUDA")
+
+
+def assume_cuda_for_compile_only() -> bool:
+    """For compile-only GPU builds on a host without a GPU (benchmarks/gpu_compile_only.py),
+    where nothing runs: GPU programs traced from now on get the FFI flag and report, their CUDA
+    targets registered without the check (which needs a GPU). False if the bridge cannot be built."""
+    global _CUDA_OK, _CUDA_FAILED
+    with _CUDA_LOCK:
+        if _bridge() is None:
+            return False
+        _register_cuda_targets()
+        _CUDA_OK, _CUDA_FAILED = True, None
+        return True
+
+
 def _cuda() -> bool:
     """Whether GPU programs traced now can call the host through the bridge: the CUDA handlers
     registered and checked once a process on this host's first GPU (about 0.1 s)."""
@@ -393,9 +413,7 @@ def _cuda() -> bool:
                     address = ctypes.cast(getattr(driver, name), ctypes.c_void_p).value
                     if not _set_slot(f"cuda:{name}", address, driver):
                         raise RuntimeError("the bridge's table is full")
-                for name, symbol in ((FLAG_TARGET, _BRIDGE.alssa_bridge_flag_cuda),
-                                     (REPORT_TARGET, _BRIDGE.alssa_bridge_report_cuda)):
-                    jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(symbol), platform="CUDA")
+                _register_cuda_targets()
                 _check_cuda()
                 _CUDA_OK = True
             except Exception as exc:              # no driver, no GPU, ROCm, a failed check

@@ -11,9 +11,10 @@ sim.kernel_lanes, the chain and MJX scans, for the paper's controller over a 1 s
 resolved for a GPU, one row per optimiser of search.optimizers and --kernel-lanes value, its
 batch the rollouts of an iteration), traced for a GPU (alssa_jax._platform.building_for) and
 compiled by this host's XLA:GPU for the target (benchmarks/_gpu_target.py). The search is built
-without its two host callbacks (the progress line and the Ctrl-C flag): a compile-only build
-cannot lower a host callback (JAX needs a GPU client for it, jax-ml/jax#23971), so its compile is
-that of the search's device program. Per program: lower and compile seconds on this host, and
+with its two host calls (the progress line and the Ctrl-C flag) as the FFI calls of
+`alssa_jax.host_ffi` into its CUDA handlers, registered without their check (it needs a GPU;
+row "host_calls": "ffi"); where the bridge cannot be built, without them ("none"): a compile-only
+build cannot lower a Python host callback (JAX needs a GPU client for it, jax-ml/jax#23971). Per program: lower and compile seconds on this host, and
 from ptxas the kernels, the most registers a thread and the spill bytes; for the rollout kernel
 (XLA's own Triton build) its registers, spills and, with a cuobjdump (pip install triton), the
 SASS instructions of its time-step loop. A program that fails to build is a row with its error: the point of a preflight is
@@ -38,7 +39,7 @@ import alssa_jax  # noqa: E402,F401  (XLA flags before JAX starts)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from alssa_jax import auto, search  # noqa: E402
+from alssa_jax import auto, host_ffi, search  # noqa: E402
 from alssa_jax._platform import building_for  # noqa: E402
 from alssa_jax.config import Config, ConfigError, SimConfig  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
@@ -71,7 +72,16 @@ def _traced_search(cfg: Config, lanes: int, optimizer: str):
     cfg, resolution = auto.resolve(cfg)
     engine = Engine(cfg)
     controller = cfg.search.controller
-    fn = search.make_search(engine, controller, optimizer, None, cfg.search.progress_every, stop=None)
+    # the progress line and Ctrl-C flag as FFI calls into the bridge's CUDA handlers, as
+    # alssa-tune builds them on a GPU (without a C compiler: the search without them)
+    host_calls = host_ffi.assume_cuda_for_compile_only()
+    if host_calls:
+        relay = search._Relay()
+        fn = search.make_search(engine, controller, optimizer, relay, cfg.search.progress_every,
+                                stop=relay)
+    else:
+        fn = search.make_search(engine, controller, optimizer, None, cfg.search.progress_every,
+                                stop=None)
     limits = search.run_limits(cfg, cfg.search.runs)
     total = cfg.search.runs if limits is None else limits.shape[0]
     with engine.precision():
@@ -82,7 +92,8 @@ def _traced_search(cfg: Config, lanes: int, optimizer: str):
     scenarios = cfg.scenarios.count if cfg.scenarios.count > 0 else 1
     row = {"program": "search", "precision": cfg.sim.precision, "kernel_lanes": cfg.sim.kernel_lanes,
            "batch": cfg.search.population * total * scenarios, "resolved": resolution.line(),
-           "iterations": cfg.search.iterations, "optimizer": optimizer}
+           "iterations": cfg.search.iterations, "optimizer": optimizer,
+           "host_calls": "ffi" if host_calls else "none"}
     return engine, fn, args, row
 
 
@@ -100,6 +111,9 @@ def build(program: str, precision: str, lanes: int, batch: int, device, horizon:
                **_gpu_target.kernel_summary(built["kernels"]))
     text = built["compiled"].as_text()
     row["triton_calls"] = text.count('custom_call_target="__gpu$xla.gpu.triton"')
+    if program == "search":    # the host calls compiled in (host_ffi's flag and report targets)
+        row["ffi_calls"] = sum(text.count(f'custom_call_target="{t}"')
+                               for t in (host_ffi.FLAG_TARGET, host_ffi.REPORT_TARGET))
     return row
 
 

@@ -141,6 +141,22 @@ def _no_cuda_driver(real_cdll):
 
 
 @needs_bridge
+def test_compile_only_gpu_builds_get_the_ffi_calls():
+    """benchmarks/gpu_compile_only.py: GPU programs traced after assume_cuda_for_compile_only
+    hold the flag and report as FFI custom calls (no Python callback), unchecked."""
+    from alssa_jax import _platform
+
+    with _platform.building_for("gpu"):
+        assert host_ffi.assume_cuda_for_compile_only()
+        assert host_ffi.available() and host_ffi.summary()["gpu"] == "ffi"
+        flag, report = host_ffi.flag_fn(lambda: False), host_ffi.report_fn(print)
+        assert flag is not None and report is not None
+        text = jax.jit(lambda x: _loop(flag, report, x)).lower(jnp.float32(1.0)).as_text()
+    assert f"@{host_ffi.FLAG_TARGET}(" in text and f"@{host_ffi.REPORT_TARGET}(" in text
+    assert "callback" not in text
+
+
+@needs_bridge
 def test_the_cuda_check_program_passes_through_the_cpu_handlers(monkeypatch):
     """_check_cuda's program and expected values, run where its FFI calls reach the CPU handlers
     (its device made the CPU): a check that a correct handler passes, and a wrong one fails."""
