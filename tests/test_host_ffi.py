@@ -1,6 +1,9 @@
 """The XLA FFI host bridge (alssa_jax.host_ffi): the stop flag, the progress report and the C
 rollout as FFI calls in CPU programs, equal to the Python callbacks they replace, and the search
-executable stored by JAX's persistent cache so that a second process does not compile it."""
+executable stored by JAX's persistent cache so that a second process does not compile it. For GPU
+programs, without a GPU: the CUDA check's program and expected values through the CPU handlers,
+the CUDA handlers' logic in a C harness (a made-up call frame, stream and driver), their clean
+errors, and the FFI calls in compile-only GPU builds."""
 
 import json
 import os
@@ -280,3 +283,180 @@ def test_the_c_rollout_under_vmap_equals_a_loop():
                               jax.tree_util.tree_map(lambda x: x[k], scen))
             np.testing.assert_array_equal(batched.objective[k], one.objective)
     assert np.all(np.isfinite(batched.objective))
+
+
+# The CUDA handlers' own logic, without a GPU: the bridge's C compiled with a harness that calls
+# them with a made-up call frame, an XLA API whose stream is a made-up handle, and "driver"
+# functions that copy host memory and count what they are asked (device pointers are host ones).
+_CUDA_HARNESS = r"""
+struct XLA_FFI_Error { char message[256]; };
+static int stream_fails, ctx_fails, copy_fails, pushes, pops, syncs, destroyed, flag_value;
+static void *stream_seen;
+static int64_t n_logged;
+static int32_t log_t[16];
+static double log_v[16];
+#define STREAM ((void *)0x5eed)
+#define CTX ((void *)0xc0de)
+
+static XLA_FFI_Error *error_create(XLA_FFI_Error_Create_Args *a) {
+  XLA_FFI_Error *e = calloc(1, sizeof *e);
+  strncpy(e->message, a->message, sizeof e->message - 1);
+  return e;
+}
+static void error_destroy(XLA_FFI_Error_Destroy_Args *a) { destroyed++; free(a->error); }
+static XLA_FFI_Error *stream_get(XLA_FFI_Stream_Get_Args *a) {
+  if (stream_fails) { XLA_FFI_Error_Create_Args c = {0}; c.message = "no stream"; return error_create(&c); }
+  a->stream = STREAM;
+  return NULL;
+}
+static int get_ctx(void *s, void **c) { stream_seen = s; *c = CTX; return ctx_fails; }
+static int push(void *c) { pushes += c == CTX; return 0; }
+static int pop(void **c) { pops++; *c = CTX; return 0; }
+static int sync_(void *s) { syncs += s == STREAM; return 0; }
+static int dtoh(void *dst, uint64_t src, size_t n, void *s) {
+  if (copy_fails || s != STREAM) return 1;
+  memcpy(dst, (void *)(uintptr_t)src, n); return 0;
+}
+static int htod(uint64_t dst, const void *src, size_t n, void *s) {
+  if (copy_fails || s != STREAM) return 1;
+  memcpy((void *)(uintptr_t)dst, src, n); return 0;
+}
+static int flag_cb(void) { return flag_value; }
+static void report_cb(int64_t t, double v) {
+  if (n_logged < 16) { log_t[n_logged] = (int32_t)t; log_v[n_logged] = v; n_logged++; }
+}
+
+int harness_setup(int stream_f, int ctx_f, int copy_f, int flag) {
+  stream_fails = stream_f; ctx_fails = ctx_f; copy_fails = copy_f; flag_value = flag;
+  pushes = pops = syncs = destroyed = 0; n_logged = 0; stream_seen = NULL;
+  alssa_bridge_register("cuda:cuStreamGetCtx", (void *)get_ctx);
+  alssa_bridge_register("cuda:cuCtxPushCurrent_v2", (void *)push);
+  alssa_bridge_register("cuda:cuCtxPopCurrent_v2", (void *)pop);
+  alssa_bridge_register("cuda:cuStreamSynchronize", (void *)sync_);
+  alssa_bridge_register("cuda:cuMemcpyDtoHAsync_v2", (void *)dtoh);
+  alssa_bridge_register("cuda:cuMemcpyHtoDAsync_v2", (void *)htod);
+  alssa_bridge_register("flag-key", (void *)flag_cb);
+  return alssa_bridge_register("report-key", (void *)report_cb);
+}
+void harness_counts(int64_t *out) {
+  out[0] = pushes; out[1] = pops; out[2] = syncs; out[3] = destroyed; out[4] = n_logged;
+  out[5] = stream_seen == STREAM;
+}
+void harness_log(int32_t *t, double *v) {
+  for (int64_t i = 0; i < n_logged; i++) { t[i] = log_t[i]; v[i] = log_v[i]; }
+}
+
+/* one call of a CUDA handler (flag: 0 args, 1 ret; report: 2 args, 0 rets) with attribute key */
+int harness_call(int which, const char *key, int64_t n, int t_dtype, int v_dtype,
+                 void *t_data, void *v_data, void *out_data, char *message) {
+  static XLA_FFI_Api api;
+  api.XLA_FFI_Error_Create = error_create;
+  api.XLA_FFI_Error_Destroy = error_destroy;
+  api.XLA_FFI_Stream_Get = stream_get;
+  int64_t dims[1] = {n};
+  XLA_FFI_Buffer t = {0}, v = {0}, out = {0};
+  t.dtype = t_dtype; t.data = t_data; t.rank = 1; t.dims = dims;
+  v.dtype = v_dtype; v.data = v_data; v.rank = 1; v.dims = dims;
+  out.dtype = XLA_FFI_DataType_PRED; out.data = out_data; out.rank = 1; out.dims = dims;
+  XLA_FFI_ArgType arg_types[2] = {XLA_FFI_ArgType_BUFFER, XLA_FFI_ArgType_BUFFER};
+  XLA_FFI_RetType ret_types[1] = {XLA_FFI_RetType_BUFFER};
+  void *flag_args[1] = {&t}, *report_args[2] = {&t, &v}, *rets[1] = {&out};
+  XLA_FFI_ByteSpan name = {"key", 3}, value = {key, strlen(key)};
+  XLA_FFI_ByteSpan *names[1] = {&name};
+  XLA_FFI_AttrType attr_types[1] = {XLA_FFI_AttrType_STRING};
+  void *attrs[1] = {&value};
+  XLA_FFI_CallFrame cf;
+  memset(&cf, 0, sizeof cf);
+  cf.api = &api;
+  cf.stage = XLA_FFI_ExecutionStage_EXECUTE;
+  cf.args.size = which ? 2 : 1; cf.args.types = arg_types; cf.args.args = which ? report_args : flag_args;
+  cf.rets.size = which ? 0 : 1; cf.rets.types = ret_types; cf.rets.rets = rets;
+  cf.attrs.size = 1; cf.attrs.types = attr_types; cf.attrs.names = names; cf.attrs.attrs = attrs;
+  XLA_FFI_Error *e = which ? alssa_bridge_report_cuda(&cf) : alssa_bridge_flag_cuda(&cf);
+  if (!e) return 0;
+  strncpy(message, e->message, 255);
+  free(e);
+  return 1;
+}
+"""
+
+
+S32, F16, F32, F64 = 4, 10, 11, 12            # XLA_FFI_DataType codes (c_api.h)
+
+
+@pytest.fixture(scope="module")
+def cuda_harness():
+    import ctypes
+
+    from alssa_jax import toolchain
+
+    include = jax.ffi.include_dir()
+    path, _ = toolchain.compile_c(host_ffi.C_SOURCE + _CUDA_HARNESS, include_dirs=(include,),
+                                  name="ffi-cuda-harness")
+    lib = ctypes.CDLL(str(path))
+    lib.harness_call.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int64, ctypes.c_int,
+                                 ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                 ctypes.c_char_p]
+    lib.harness_counts.argtypes = [ctypes.c_void_p]
+    lib.harness_log.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+
+    def call(which, n=2, *, t=None, v=None, out=None, key=None, t_dtype=S32, v_dtype=F32, fails=(0, 0, 0),
+             flag=1):
+        assert lib.harness_setup(*fails, flag) == 0
+        message = ctypes.create_string_buffer(256)
+        ptr = lambda a: None if a is None else a.ctypes.data
+        key = key or ("report-key" if which else "flag-key")
+        failed = lib.harness_call(which, key.encode(), n, t_dtype, v_dtype, ptr(t), ptr(v), ptr(out),
+                                  message)
+        counts = np.zeros(6, np.int64)
+        lib.harness_counts(counts.ctypes.data)
+        logged_t, logged_v = np.zeros(16, np.int32), np.zeros(16)
+        lib.harness_log(logged_t.ctypes.data, logged_v.ctypes.data)
+        k = int(counts[4])
+        return (message.value.decode() if failed else None, dict(zip(
+            ("pushes", "pops", "syncs", "destroyed", "logged", "stream"), counts.tolist())),
+            list(zip(logged_t[:k].tolist(), logged_v[:k].tolist())))
+
+    return call
+
+
+@needs_bridge
+def test_the_cuda_flag_handler_copies_the_flag_on_the_stream(cuda_harness):
+    t = np.zeros(3, np.int32)
+    for flag in (1, 0):
+        out = np.full(3, 7, np.uint8)
+        error, counts, _ = cuda_harness(0, 3, t=t, out=out, flag=flag)
+        assert error is None
+        np.testing.assert_array_equal(out, [flag] * 3)
+        assert counts["pushes"] == counts["pops"] == 1 and counts["syncs"] == 1 and counts["stream"]
+    out = np.full(3, 7, np.uint8)
+    error, counts, _ = cuda_harness(0, 3, t=t, out=out, fails=(0, 0, 1))
+    assert error == "alssa_jax: copying the flag to the GPU failed"
+    assert counts["pushes"] == counts["pops"] == 1            # the context is popped on failure too
+
+
+@needs_bridge
+@pytest.mark.parametrize("dtype, code", [(np.float32, F32), (np.float64, F64)])
+def test_the_cuda_report_handler_copies_then_reports_each_element(cuda_harness, dtype, code):
+    t, v = np.asarray([4, 4], np.int32), np.asarray([1.5, 2.5], dtype)
+    error, counts, logged = cuda_harness(1, 2, t=t, v=v, v_dtype=code)
+    assert error is None and logged == [(4, 1.5), (4, 2.5)]
+    assert counts["pushes"] == counts["pops"] == 1 and counts["syncs"] == 1 and counts["stream"]
+
+
+@needs_bridge
+def test_the_cuda_handlers_errors(cuda_harness):
+    t, v, out = np.zeros(2, np.int32), np.zeros(2, np.float32), np.zeros(2, np.uint8)
+    error, counts, logged = cuda_harness(1, 2, t=t, v=v, v_dtype=F16)         # refused
+    assert error.startswith("alssa_jax: report takes int32 iterations") and not logged
+    assert counts["pushes"] == 0
+    error, counts, _ = cuda_harness(0, 2, t=t, out=out, fails=(1, 0, 0))
+    assert error == "alssa_jax: XLA gave this call no CUDA stream" and counts["destroyed"] == 1
+    assert counts["pushes"] == counts["pops"] == 0
+    error, counts, _ = cuda_harness(1, 2, t=t, v=v, fails=(0, 1, 0))
+    assert error == "alssa_jax: no CUDA context for this call's stream" and counts["pops"] == 0
+    error, counts, logged = cuda_harness(1, 2, t=t, v=v, fails=(0, 0, 1))
+    assert error == "alssa_jax: copying the report from the GPU failed" and not logged
+    assert counts["pushes"] == counts["pops"] == 1
+    error, _, _ = cuda_harness(0, 2, t=t, out=out, key="no-such-key")
+    assert error == "alssa_jax: no flag registered under this key in this process"
