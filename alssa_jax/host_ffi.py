@@ -401,7 +401,8 @@ def assume_cuda_for_compile_only() -> bool:
 
 def _cuda() -> bool:
     """Whether GPU programs traced now can call the host through the bridge: the CUDA handlers
-    registered and checked once a process on this host's first GPU (about 0.1 s)."""
+    registered and checked once a process on this host's first GPU (a small program's compile
+    and run; its time on a GPU is not measured yet)."""
     global _CUDA_OK, _CUDA_FAILED
     with _CUDA_LOCK:
         if _CUDA_OK is None:
