@@ -25,15 +25,20 @@ export ALSSA_JAX_CACHE=$PWD/runs/cache
 # 1f. issue 13 item 4: whether GPU programs call the host through the FFI bridge's CUDA handlers
 #     (then JAX's persistent cache can store the search: stage 1's second run compiles nothing), or
 #     why they keep Python callbacks (host_ffi._check_cuda failed)
-#     (a crash or a failed check: the stages after it run with ALSSA_JAX_NO_FFI=1, as before the bridge)
+#     (a crash: the stages after it run with ALSSA_JAX_NO_FFI=1, as before the bridge)
 if want 1f; then
 timeout $(left 25) python3 -c "
+import time
 from alssa_jax import host_ffi, _platform
+import jax; jax.devices()
 with _platform.building_for('gpu'):
-    print('GPU host calls:', 'ffi' if host_ffi.available() else host_ffi.unavailable_reason())
+    t0 = time.perf_counter(); ok = host_ffi.available(); t1 = time.perf_counter()
+    print('GPU host calls:', 'ffi' if ok else host_ffi.unavailable_reason())
+    print(f'bridge build + CUDA check: {t1 - t0:.2f} s')
 " > runs/ffi-check.log 2>&1; echo "exit $?" >> runs/ffi-check.log
 tail -4 runs/ffi-check.log | tee -a runs_gpu.log
-grep -q "^GPU host calls: ffi" runs/ffi-check.log || { export ALSSA_JAX_NO_FFI=1; echo "ALSSA_JAX_NO_FFI=1 from here" | tee -a runs_gpu.log; }
+# a check that failed cleanly leaves the GPU programs on callbacks by itself (the CPU ones keep the bridge)
+grep -q "^GPU host calls:" runs/ffi-check.log || { export ALSSA_JAX_NO_FFI=1; echo "ALSSA_JAX_NO_FFI=1 from here" | tee -a runs_gpu.log; }
 save
 fi
 # 1. issue 13: the paper's protocol through the CLI with NO overrides (sim.* = "auto": kernel, float32
