@@ -73,9 +73,41 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_CONFIG, f"alssa-tune: error: {message} (see alssa-tune --help)\n")
 
 
+def _version() -> str:
+    """alssa-tune's --version line: this package's version and what it runs on (read from the
+    installed distributions' metadata: nothing is imported)."""
+    from importlib import metadata
+
+    from . import __version__
+
+    def installed(name: str) -> str:
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return "not installed"
+
+    deps = ", ".join(f"{name} {installed(name)}" for name in ("jax", "jaxlib", "mujoco"))
+    return f"alssa-tune {__version__} ({deps}; Python {platform.python_version()})"
+
+
+class _VersionAction(argparse.Action):
+    """--version: print _version() and exit 0 (worked out only when asked: 30 ms of metadata)."""
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS,
+                         help="print the version of alssa-tune and of what it runs on, and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        with contextlib.suppress(OSError):  # to stdout, as argparse's own; a closed reader: quiet
+            sys.stdout.write(_version() + "\n")
+            sys.stdout.flush()
+        parser.exit(0)
+
+
 def _parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="alssa-tune", description="Tune sliding-mode controller gains "
-                 "with ALSSA/SSA over batched MJX rollouts of the IRB120.")
+    ap = _Parser(prog="alssa-tune", description="Tune the sliding-mode controller gains of the "
+                 "IRB120 arm with ALSSA and other optimisers over batched rollouts.")
+    ap.add_argument("--version", action=_VersionAction)
     ap.add_argument("--config", required=True, help="TOML config (see configs/)")
     ap.add_argument("--out", help="output directory (default: runs/<config>-<time>)")
     ap.add_argument("--seed", type=int, help="search seed (overrides search.seed)")

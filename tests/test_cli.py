@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+import alssa_jax
 from alssa_jax.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -237,3 +238,17 @@ def test_an_unusable_cache_is_one_warning_line_and_leaves_no_temporary_folder(tm
     assert "UserWarning" not in proc.stderr and "writable_dir(" not in proc.stderr
     assert {p.name for p in (tmp_path / "run").iterdir()} == EXPECTED
     assert list(scratch.iterdir()) == []
+
+
+def test_version_is_one_line_on_stdout_even_for_a_reader_that_is_gone():
+    done = _cli("--version")
+    assert done.returncode == 0 and done.stderr == ""
+    line = done.stdout.strip()
+    assert "\n" not in line and line.startswith(f"alssa-tune {alssa_jax.__version__} (jax ")
+    # the reader closed before the first byte (alssa-tune --version | head -c 0): no traceback
+    proc = subprocess.Popen([sys.executable, "-m", "alssa_jax.cli", "--version"], cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    assert proc.wait(timeout=60) == 0
+    assert proc.stderr.read() == b""
