@@ -72,6 +72,22 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):     # one line, exit 2 (argparse prints the whole usage otherwise)
         self.exit(EXIT_CONFIG, f"alssa-tune: error: {message} (see alssa-tune --help)\n")
 
+    def parse_known_args(self, args=None, namespace=None):
+        """An unknown option is named first (argparse would first say that --config is missing
+        when it was mistyped), with the known option it is closest to."""
+        import difflib
+
+        known = [o for action in self._actions for o in action.option_strings]
+        for arg in sys.argv[1:] if args is None else args:
+            if arg == "--":
+                break
+            option = arg.split("=", 1)[0]
+            if option.startswith("-") and len(option) > 1 and not option[1:2].isdigit() \
+                    and option not in known and not any(k.startswith(option) for k in known):
+                close = difflib.get_close_matches(option, known, n=1)
+                self.error(f"unknown option {option}" + (f" (did you mean {close[0]}?)" if close else ""))
+        return super().parse_known_args(args, namespace)
+
 
 def _version() -> str:
     """alssa-tune's --version line: this package's version and what it runs on (read from the

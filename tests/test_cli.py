@@ -252,3 +252,14 @@ def test_version_is_one_line_on_stdout_even_for_a_reader_that_is_gone():
     proc.stdout.close()
     assert proc.wait(timeout=60) == 0
     assert proc.stderr.read() == b""
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--conifg", str(SMOKE)], "unknown option --conifg (did you mean --config?)"),
+    (["--config", str(SMOKE), "--qiet"], "unknown option --qiet (did you mean --quiet?)"),
+    (["--config", str(SMOKE), "-x"], "unknown option -x (see"),
+])
+def test_a_mistyped_option_is_named_before_a_missing_one(args, named):
+    done = _cli(*args)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.count("\n") == 1 and named in done.stderr, done.stderr
