@@ -242,6 +242,7 @@ def cli_probes() -> list[Probe]:
         Probe("seed 2**63-1 with runs 2", "error", "search.seed",
               args=["--set", "search.seed=9223372036854775807", "--set", "search.runs=2"]),
         Probe("unknown option", "error", "--bogus", args=["--bogus"]),
+        Probe("mistyped option", "error", "did you mean --quiet?", args=["--qiet"]),
         Probe("search.devices 4 on 1 device", "error", "search.devices",
               args=["--set", "search.devices=4"]),
         Probe("2-joint MJCF", "error", "plant.model", args=["--set", "plant.model='two.xml'"],
