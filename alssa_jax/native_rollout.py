@@ -5,7 +5,10 @@ overhead: the arithmetic of a step is a few microseconds. Here the project's own
 function (`rollout.rollout_metrics` for one gains vector and one scenario, chain backend) is traced
 to a jaxpr, emitted as C by `jaxpr_to_c` (one C value per array element, the time loop a C loop),
 compiled once with the system C compiler and cached by a hash of the source. The laws stay defined
-once (controllers.py, chain.py, plant.py, rollout.py); the C is an artefact of them.
+once (controllers.py, chain.py, plant.py, rollout.py); the C is an artefact of them. An Engine's
+rollouts are found again in a second run without being traced (0.2-0.3 s each): by a key over the
+package's code, the library versions, the engine's resolved config, the compiled MuJoCo model and
+the rest the jaxpr comes from (`build`'s source, `_source_key`); any other objects are traced.
 
 One C call advances W rollouts in the lanes of the host's vector registers (W = 8 in float64 with
 AVX-512), their transcendentals through glibc's libmvec; groups of W run over OpenMP threads. The
@@ -33,7 +36,9 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import json
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,9 +54,10 @@ from .controllers import Controller
 from .closed_loop import rollout_metrics, rollout_trajectory
 from .plant import complete_scenario
 from .toolchain import CFLAGS, _toolchain_id, cache_dir, compile_c, compiler, stop_builds, toolchain_works
-from .types import Scenario, Task
+from .types import Metrics, Scenario, Task, Trajectory
 
 SYMBOL = "alssa_rollout"
+TAKES_SOURCE = True     # make_*_fn(..., source=): an Engine's objects are found again without a trace
 # XLA options for the programs around this executor's rollouts (the search loop, the evaluation
 # wrappers): all their arithmetic is the optimiser's update and packing, the rollouts are the C, so
 # LLVM's optimisation buys nothing there. The paper's search program compiled in 0.24 s against
@@ -120,8 +126,13 @@ def lanes_for(dtype, lanes: int | None = None) -> int:
 
 
 def build(plant, controller: Controller, task: Task, dtype, *, lanes: int | None = None,
-          kind: str = "metrics") -> NativeFunction:
-    """The compiled C rollout (ROLLOUTS[kind]) of `controller` on `plant` (chain backend); memoised."""
+          kind: str = "metrics", source: str | None = None) -> NativeFunction:
+    """The compiled C rollout (ROLLOUTS[kind]) of `controller` on `plant` (chain backend); memoised.
+
+    source: what plant, controller and task were built from, exactly (an Engine's resolved
+    config: `Engine.source`), or None. Given, a second run finds its shared object by a key over
+    it and everything else the rollout's jaxpr comes from (`_source_key`) without tracing the
+    rollout (0.2-0.3 s each on a 2-core CPU); None: traced, as for any other objects."""
     dtype = np.dtype(dtype)
     lanes = lanes_for(dtype, lanes)
     key = (plant, controller, task, dtype, lanes, kind)
@@ -130,11 +141,127 @@ def build(plant, controller: Controller, task: Task, dtype, *, lanes: int | None
             raise ConfigError(f"sim.executor = 'native' needs sim.backend = 'chain', got "
                               f"{plant.backend.name!r} (the MJX pipeline has gathers the C emitter "
                               f"does not translate)")
-        closed, out_shape = trace(plant, controller, task, dtype, kind, return_shape=True)
-        native = load(closed, lanes=lanes)
-        native.out_shape = out_shape
+        index = None
+        if source is not None and _package_hash() is not None:
+            found_by = _source_key(source, plant, controller, dtype, lanes, kind)
+            index = writable_dir("native-index") / f"src-{found_by}.json"
+        native = None if index is None else _from_index(index, kind, lanes)
+        if native is None:
+            closed, out_shape = trace(plant, controller, task, dtype, kind, return_shape=True)
+            native = load(closed, lanes=lanes)
+            native.out_shape = out_shape
+            if index is not None:
+                _write_index(index, native)
         _BUILT[key] = native
     return _BUILT[key]
+
+
+# The outputs' types by kind (rollout_metrics -> Metrics, rollout_trajectory -> Trajectory): an
+# index entry records the leaves, and is used only if they rebuild exactly the recorded tree.
+OUTPUT_TYPES = {"metrics": Metrics, "trajectory": Trajectory}
+# JAX options that change what a trace gives (x64 is set by `trace` itself; recorded anyway)
+TRACE_OPTIONS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
+                 "jax_numpy_dtype_promotion", "jax_dynamic_shapes")
+
+
+def _hash_tree(root: Path) -> str | None:
+    """sha256 of every .py file below root, each with its relative path; None if there is none
+    or one cannot be read."""
+    h = hashlib.sha256()
+    paths = sorted(root.rglob("*.py"))
+    try:
+        for path in paths:
+            h.update(f"{path.relative_to(root).as_posix()}\0".encode())
+            h.update(path.read_bytes())
+            h.update(b"\0")
+    except OSError:
+        return None
+    return h.hexdigest() if paths else None
+
+
+@functools.lru_cache(maxsize=None)
+def _package_hash() -> str | None:
+    """_hash_tree of this package (read once a process): the code a rollout's jaxpr and its C
+    come from; None (no sources to hash, e.g. an install without .py files: every build then
+    traces)."""
+    return _hash_tree(Path(__file__).resolve().parent)
+
+
+def _model_hash(mj_model) -> str:
+    """sha256 of the compiled MuJoCo model (its MJB bytes: every size, parameter and option)."""
+    import mujoco
+
+    buffer = np.zeros(mujoco.mj_sizeModel(mj_model), np.uint8)
+    mujoco.mj_saveModel(mj_model, None, buffer)
+    return hashlib.sha256(buffer.tobytes()).hexdigest()
+
+
+def _source_key(source: str, plant, controller: Controller, dtype, lanes: int, kind: str) -> str:
+    """A hash of everything a rollout's jaxpr and C come from: this package's code, the versions
+    of Python and of the libraries that trace, emit and build it, `source` (what the engine's
+    objects were built from), the compiled MuJoCo model, the controller, precision, lanes, kind,
+    the platform traced for, JAX's tracing options and the C toolchain."""
+    import jaxlib
+    import ml_dtypes
+    import mujoco
+
+    from ._platform import trace_platform
+
+    parts = [str(_package_hash()), sys.version, f"jax {jax.__version__}", f"jaxlib {jaxlib.__version__}",
+             f"numpy {np.__version__}", f"mujoco {mujoco.__version__}",
+             f"ml_dtypes {ml_dtypes.__version__}", source, _model_hash(plant.mj_model),
+             controller.name, str(np.dtype(dtype)), str(lanes), kind, trace_platform(),
+             _toolchain_id(compiler()),
+             *(f"{name}={getattr(jax.config, name, None)}" for name in TRACE_OPTIONS)]
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:32]
+
+
+def _write_index(index: Path, native: NativeFunction) -> None:
+    """Record native's shared object and shapes under `index` (atomically; failures ignored)."""
+    leaves, tree = jax.tree_util.tree_flatten(native.out_shape)
+    entry = {"so": native.path.name, "n_in": native.n_in, "n_out": native.n_out,
+             "dtype": str(native.dtype), "tree": str(tree),
+             "outputs": [[list(leaf.shape), str(np.dtype(leaf.dtype))] for leaf in leaves]}
+    try:
+        tmp = index.with_name(f".{index.name}.{os.getpid()}")
+        tmp.write_text(json.dumps(entry))
+        os.replace(tmp, index)
+    except OSError:
+        pass                                   # the index only saves time
+
+
+def _from_index(index: Path, kind: str, lanes: int) -> NativeFunction | None:
+    """The NativeFunction an index entry records, loaded; None if there is none, or it is
+    unreadable, or its shared object is gone, or its outputs do not rebuild its recorded tree."""
+    try:
+        entry = json.loads(index.read_text())
+        so = cache_dir() / entry["so"]
+        if not (so.name.startswith("rollout-") and so.suffix == ".so" and so.is_file()):
+            return None
+        leaves = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in entry["outputs"]]
+        out_type = OUTPUT_TYPES[kind]
+        if len(leaves) != len(out_type._fields):
+            return None
+        out_shape = out_type(*leaves)
+        if str(jax.tree_util.tree_structure(out_shape)) != entry["tree"]:
+            return None
+        n_in, n_out, dtype = int(entry["n_in"]), int(entry["n_out"]), np.dtype(entry["dtype"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    lib = _open(so)
+    return NativeFunction(lib, n_in, n_out, dtype, so, 0.0, lanes, out_shape=out_shape)
+
+
+def _open(path: Path):
+    """The shared object at path, with alssa_rollout's signature declared."""
+    lib = ctypes.CDLL(str(path))
+    lib.alssa_rollout.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+    lib.alssa_rollout.restype = None
+    return lib
 
 
 def _jaxpr_key(closed_jaxpr, lanes: int) -> str:
@@ -175,35 +302,38 @@ def load(closed_jaxpr, *, lanes: int | None = None) -> NativeFunction:
     """closed_jaxpr emitted as C, compiled (or found in the cache) and loaded; lanes: lanes_for."""
     lanes = lanes_for(jaxpr_to_c.packed_dtype(closed_jaxpr), lanes)
     path, seconds = _compile_jaxpr(closed_jaxpr, lanes)
-    lib = ctypes.CDLL(str(path))
-    lib.alssa_rollout.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
-    lib.alssa_rollout.restype = None
+    lib = _open(path)
     n_in, n_out = jaxpr_to_c.row_sizes(closed_jaxpr)
     return NativeFunction(lib, n_in, n_out, jaxpr_to_c.packed_dtype(closed_jaxpr), path, seconds,
                           lanes)
 
 
-def make_metrics_fn(plant, controller: Controller, task: Task, cfg: Config, *, mesh=None):
+def make_metrics_fn(plant, controller: Controller, task: Task, cfg: Config, *, mesh=None,
+                    source: str | None = None):
     """The batched metrics rollout of `controller` as one call into compiled C.
 
     Returns fn(gains, scenarios) -> rollout.Metrics, with a gains pytree of (B,) leaves and a
     batched Scenario (B,), like `jax.vmap(rollout_metrics)`; usable inside jit / scan.
+    source: see `build` (an Engine passes its own).
     """
-    return _callback_fn(plant, controller, task, cfg, "metrics", batched=True)
+    return _callback_fn(plant, controller, task, cfg, "metrics", batched=True, source=source)
 
 
-def make_trajectory_fn(plant, controller: Controller, task: Task, cfg: Config):
+def make_trajectory_fn(plant, controller: Controller, task: Task, cfg: Config, *,
+                       source: str | None = None):
     """One rollout's full trajectory in compiled C (scalar C, one rollout a call).
 
     Returns fn(gains, scenario) -> rollout.Trajectory, like `rollout_trajectory`, for one gains
-    pytree of () leaves and one Scenario; usable inside jit.
+    pytree of () leaves and one Scenario; usable inside jit. source: see `build`.
     """
-    return _callback_fn(plant, controller, task, cfg, "trajectory", batched=False, lanes=0)
+    return _callback_fn(plant, controller, task, cfg, "trajectory", batched=False, lanes=0,
+                        source=source)
 
 
-def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lanes: int | None = None):
+def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lanes: int | None = None,
+                 source: str | None = None):
     dtype = np.dtype(np.float64 if cfg.sim.precision == "float64" else np.float32)
-    native = build(plant, controller, task, dtype, lanes=lanes, kind=kind)
+    native = build(plant, controller, task, dtype, lanes=lanes, kind=kind, source=source)
     out_leaves, out_tree = jax.tree_util.tree_flatten(native.out_shape)   # traced once, by build
     in_shapes = [x.shape for x in jax.tree_util.tree_leaves(_example(controller, dtype, jax.ShapeDtypeStruct))]
 

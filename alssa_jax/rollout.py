@@ -94,6 +94,7 @@ class Engine:
             self.plant = make_plant(cfg)
         self.task = Task.from_config(cfg)
         self.controllers = {name: make_controller(name, cfg) for name in CONTROLLERS}
+        self._built = (cfg, self.plant, self.task, dict(self.controllers))   # see `source`
         self._jitted: dict[tuple, Any] = {}
         self.cache: dict[tuple, Any] = {}   # compiled searches (see search.compiled_search)
 
@@ -145,7 +146,8 @@ class Engine:
                 raise ValueError(f"executor {self.cfg.sim.executor!r} takes no fixed_scenario")
             extra["fixed_scenario"] = fixed_scenario
         return self.executor.make_metrics_fn(self.plant, self.controller(name), self.task,
-                                             self.cfg, mesh=current_mesh(), **extra)
+                                             self.cfg, mesh=current_mesh(), **extra,
+                                             **self._source_arg())
 
     @property
     def compiler_options(self) -> dict | None:
@@ -155,6 +157,22 @@ class Engine:
         if jax.default_backend() != "cpu":
             return None
         return getattr(self.executor, "COMPILER_OPTIONS", None)
+
+    @property
+    def source(self) -> str | None:
+        """What this engine's plant, task and controllers were built from: its resolved config's
+        content (`engine_key`), for executors that find their compiled rollouts by it (native:
+        TAKES_SOURCE); None once any of them (or cfg) was replaced on the engine."""
+        cfg, plant, task, controllers = self._built
+        if not (self.cfg is cfg and self.plant is plant and self.task is task
+                and self.controllers.keys() == controllers.keys()
+                and all(self.controllers[n] is c for n, c in controllers.items())):
+            return None
+        return engine_key(cfg)
+
+    def _source_arg(self) -> dict:
+        """{"source": self.source} for an executor that takes it, else {}."""
+        return {"source": self.source} if getattr(self.executor, "TAKES_SOURCE", False) else {}
 
     @property
     def takes_fixed_scenario(self) -> bool:
@@ -170,7 +188,7 @@ class Engine:
                 fn = self.metrics_fn(name)
             elif hasattr(self.executor, "make_trajectory_fn"):   # e.g. native: compiled C too
                 fn = self.executor.make_trajectory_fn(self.plant, self.controllers[name],
-                                                      self.task, self.cfg)
+                                                      self.task, self.cfg, **self._source_arg())
             else:
                 fn = functools.partial(rollout_trajectory, self.plant, self.controllers[name],
                                        self.task)

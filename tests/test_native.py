@@ -265,3 +265,110 @@ def test_stale_build_folders_are_swept(monkeypatch, tmp_path):
         (d / "rollout.c").write_text("x")
     native_rollout.compile_c("int h(void) { return 3; }\n")
     assert not dead.exists() and live.exists() and other.exists()
+
+
+def _no_trace(*_args, **_kwargs):
+    raise AssertionError("traced: the index entry was not used")
+
+
+def test_an_engine_finds_its_c_again_without_tracing(monkeypatch, tmp_path):
+    """A second engine of the same config (a second run) finds its shared objects by
+    Engine.source without tracing a rollout, and gives bitwise the same metrics and trajectory."""
+    from alssa_jax.rollout import Engine
+
+    monkeypatch.setenv("ALSSA_JAX_CACHE", str(tmp_path))
+    monkeypatch.setattr(native_rollout, "_BUILT", {})
+    cfg = _cfg("native", "float32", horizon=0.05)
+    gains = np.random.default_rng(3).uniform(0.5, 2.5, (4, 6))
+    first = Engine(cfg)
+    assert first.source is not None
+    metrics, traj = first.evaluate("alssa_rbftsm", gains), first.trajectory("gftsm")
+    assert len(list((tmp_path / "native-index").glob("src-*.json"))) == 2
+
+    monkeypatch.setattr(native_rollout, "_BUILT", {})         # as in a new process
+    monkeypatch.setattr(native_rollout, "trace", _no_trace)
+    second = Engine(cfg)
+    again, traj_again = second.evaluate("alssa_rbftsm", gains), second.trajectory("gftsm")
+    for a, b in zip((*metrics, *traj), (*again, *traj_again)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_another_config_a_replaced_plant_or_a_bad_entry_traces_again(monkeypatch, tmp_path):
+    from alssa_jax.rollout import Engine
+
+    monkeypatch.setenv("ALSSA_JAX_CACHE", str(tmp_path))
+    monkeypatch.setattr(native_rollout, "_BUILT", {})
+    cfg = _cfg("native", "float32", horizon=0.05)
+    gains = np.full((2, 6), 1.5)
+    reference = Engine(cfg).evaluate("alssa_rbftsm", gains)
+    traced = []
+    real_trace = native_rollout.trace
+    monkeypatch.setattr(native_rollout, "trace", lambda *a, **k: traced.append(1) or real_trace(*a, **k))
+
+    def fresh(engine_cfg, **replace):
+        monkeypatch.setattr(native_rollout, "_BUILT", {})
+        engine = Engine(engine_cfg)
+        for name, value in replace.items():
+            setattr(engine, name, value)
+        return engine
+
+    other = cfg.replace(tsm=dataclasses.replace(cfg.tsm, gamma=cfg.tsm.gamma * 2))
+    fresh(other).evaluate("alssa_rbftsm", gains)
+    assert len(traced) == 1                                   # another config: another key
+    engine = fresh(cfg, plant=Engine(other).plant)            # replaced after it was built
+    assert engine.source is None
+    engine.evaluate("alssa_rbftsm", gains)
+    assert len(traced) == 2
+    for entry in (tmp_path / "native-index").glob("src-*.json"):
+        entry.write_text("{not json")
+    again = fresh(cfg).evaluate("alssa_rbftsm", gains)        # unreadable entry: traced, rewritten
+    assert len(traced) == 3
+    np.testing.assert_array_equal(again.objective, reference.objective)
+    fresh(cfg).evaluate("alssa_rbftsm", gains)                # and found again
+    assert len(traced) == 3
+    monkeypatch.setattr(native_rollout, "_package_hash", lambda: None)   # no sources to hash
+    fresh(cfg).evaluate("alssa_rbftsm", gains)
+    assert len(traced) == 4
+
+
+def test_the_source_key_covers_what_the_jaxpr_comes_from(monkeypatch):
+    """_source_key changes with each thing a rollout's jaxpr or C depends on."""
+    from alssa_jax.rollout import Engine
+
+    engine = Engine(_cfg("native", "float32", horizon=0.05))
+    plant, ctrl = engine.plant, engine.controllers["alssa_rbftsm"]
+    key = lambda **kw: native_rollout._source_key(**{
+        "source": engine.source, "plant": plant, "controller": ctrl, "dtype": np.float32,
+        "lanes": 8, "kind": "metrics", **kw})
+    base = key()
+    other_model = Engine(_cfg("native", "float32", horizon=0.05).replace(
+        plant=dataclasses.replace(engine.cfg.plant, armature=[0.2] * 6))).plant
+    variants = [key(source=engine.source + " "), key(plant=other_model),
+                key(controller=engine.controllers["gftsm"]), key(dtype=np.float64), key(lanes=4),
+                key(kind="trajectory")]
+    assert base not in variants and len(set(variants)) == len(variants)
+    monkeypatch.setattr(native_rollout, "_package_hash", lambda: "another version of the code")
+    assert key() != base
+    from alssa_jax import _platform
+    monkeypatch.undo()
+    with _platform.building_for("gpu"):
+        assert key() != base
+
+
+
+def test_the_code_hash_changes_with_any_module(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    (tmp_path / "notes.txt").write_text("not code")
+    hashes = [native_rollout._hash_tree(tmp_path)]
+    (tmp_path / "notes.txt").write_text("still not code")
+    assert native_rollout._hash_tree(tmp_path) == hashes[0]
+    (tmp_path / "sub" / "b.py").write_text("y = 3\n")                 # a module changed
+    hashes.append(native_rollout._hash_tree(tmp_path))
+    (tmp_path / "c.py").write_text("")                                # a module added
+    hashes.append(native_rollout._hash_tree(tmp_path))
+    (tmp_path / "sub" / "b.py").rename(tmp_path / "b.py")             # a module moved
+    hashes.append(native_rollout._hash_tree(tmp_path))
+    assert len(set(hashes)) == 4
+    assert native_rollout._hash_tree(tmp_path / "sub") is None        # nothing to hash: no key
