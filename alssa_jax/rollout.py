@@ -161,14 +161,16 @@ class Engine:
     @property
     def source(self) -> str | None:
         """What this engine's plant, task and controllers were built from: its resolved config's
-        content (`engine_key`), for executors that find their compiled rollouts by it (native:
-        TAKES_SOURCE); None once any of them (or cfg) was replaced on the engine."""
+        content (`engine_key`) less [search] and [report], which none of them reads (a new seed
+        or iteration count finds the same rollouts), for executors that find their compiled
+        rollouts by it (native: TAKES_SOURCE); None once any of them (or cfg) was replaced on
+        the engine."""
         cfg, plant, task, controllers = self._built
         if not (self.cfg is cfg and self.plant is plant and self.task is task
                 and self.controllers.keys() == controllers.keys()
                 and all(self.controllers[n] is c for n, c in controllers.items())):
             return None
-        return engine_key(cfg)
+        return engine_key(cfg.replace(search=type(cfg.search)(), report=type(cfg.report)()))
 
     def _source_arg(self) -> dict:
         """{"source": self.source} for an executor that takes it, else {}."""

@@ -312,6 +312,9 @@ def test_another_config_a_replaced_plant_or_a_bad_entry_traces_again(monkeypatch
             setattr(engine, name, value)
         return engine
 
+    seeded = cfg.replace(search=dataclasses.replace(cfg.search, seed=7, iterations=3))
+    fresh(seeded).evaluate("alssa_rbftsm", gains)             # [search] is not read: found again
+    assert traced == []
     other = cfg.replace(tsm=dataclasses.replace(cfg.tsm, gamma=cfg.tsm.gamma * 2))
     fresh(other).evaluate("alssa_rbftsm", gains)
     assert len(traced) == 1                                   # another config: another key
