@@ -200,18 +200,20 @@ def _source_key(source: str, plant, controller: Controller, dtype, lanes: int, k
     """A hash of everything a rollout's jaxpr and C come from: this package's code, the versions
     of Python and of the libraries that trace, emit and build it, `source` (what the engine's
     objects were built from), the compiled MuJoCo model, the controller, precision, lanes, kind,
-    the platform traced for, JAX's tracing options and the C toolchain."""
+    the platform traced for, JAX's tracing options, chain.STACK (the package's one module-level
+    setting read while tracing) and the C toolchain."""
     import jaxlib
     import ml_dtypes
     import mujoco
 
+    from . import chain
     from ._platform import trace_platform
 
     parts = [str(_package_hash()), sys.version, f"jax {jax.__version__}", f"jaxlib {jaxlib.__version__}",
              f"numpy {np.__version__}", f"mujoco {mujoco.__version__}",
              f"ml_dtypes {ml_dtypes.__version__}", source, _model_hash(plant.mj_model),
              controller.name, str(np.dtype(dtype)), str(lanes), kind, trace_platform(),
-             _toolchain_id(compiler()),
+             _toolchain_id(compiler()), f"chain.STACK={chain.STACK}",   # the one module-level knob
              *(f"{name}={getattr(jax.config, name, None)}" for name in TRACE_OPTIONS)]
     h = hashlib.sha256()
     for part in parts:

@@ -356,6 +356,9 @@ def test_the_source_key_covers_what_the_jaxpr_comes_from(monkeypatch):
     monkeypatch.undo()
     with _platform.building_for("gpu"):
         assert key() != base
+    from alssa_jax import chain
+    monkeypatch.setattr(chain, "STACK", "concat")
+    assert key() != base
 
 
 
