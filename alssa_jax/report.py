@@ -141,17 +141,60 @@ def _figure(**kw):
     return fig
 
 
+DPI = 110      # every figure's PNG
+
+
+def _encode_png(rgba: np.ndarray, path: Path) -> None:
+    """An Agg canvas's RGBA pixels as the PNG fig.savefig(path, dpi=DPI) writes (the same call)."""
+    from matplotlib.image import imsave
+
+    imsave(path, rgba, format="png", origin="upper", dpi=DPI)
+
+
 def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None, out: Path, *,
                   stop=None) -> list[str]:
     """Figures 2-6 (6 joints each) and convergence.png into out; returns the file names.
 
     The five joint figures share one 3 x 2 grid whose lines, labels and limits are replaced
     before each is saved (building the axes and ticks anew cost 0.7-0.9 s of the five's 2.5 s).
-    stop: a threading.Event; once set no further figure is started (the caller checks it).
+    Each is drawn here and PNG-encoded in a thread while the next is drawn (PIL's zlib runs
+    without the GIL): the same bytes as savefig. stop: a threading.Event; once set no further
+    figure is started (the caller checks it).
     """
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alssa_jax-png") as encoder:
+        pending = []
+        try:
+            written = _write_joint_figures(trajs, out, stop, encoder, pending)
+        finally:
+            wait(pending)                 # no PNG is still being written once this returns
+        for done in pending:              # an encoding error (a full disk) raised here
+            done.result()
+    if history_best is not None and not (stop is not None and stop.is_set()):
+        fig = _figure(figsize=(6.5, 4))
+        ax = fig.subplots()
+        hb = np.atleast_2d(history_best.T).T
+        for k in range(hb.shape[1]):
+            ax.plot(np.arange(1, hb.shape[0] + 1), hb[:, k], lw=1, alpha=0.8 if hb.shape[1] > 1 else 1)
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("best J (rad)")
+        ax.set_title("Convergence of the gain search")
+        ax.grid(alpha=0.3, which="both")
+        fig.tight_layout()
+        fig.savefig(out / "convergence.png", dpi=DPI)
+        written.append("convergence.png")
+    return written
+
+
+def _write_joint_figures(trajs, out: Path, stop, encoder, pending: list) -> list[str]:
+    """Figures 2-6 drawn on one grid; each one's PNG encoded by `encoder` (futures in pending)."""
     written = []
     ref = next(iter(trajs.values()))
-    fig = _figure(figsize=(11, 8.5))
+    # drawn at the PNG's dpi (savefig(dpi=) would set it while it draws; the layout below is in
+    # figure fractions, so the pixels are the same)
+    fig = _figure(figsize=(11, 8.5), dpi=DPI)
     axes = fig.subplots(3, 2, sharex=True)
     reference, lines = [], {}
     for j, ax in enumerate(axes.flat):
@@ -184,22 +227,10 @@ def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None,
         handles = ([reference[0]] if with_reference else []) + [lines[n, 0] for n in trajs]
         axes[0, 0].legend(handles=handles, fontsize=7)
         suptitle.set_text(title)
-        fig.savefig(out / fname, dpi=110)
+        fig.canvas.draw()
+        rgba = np.array(fig.canvas.buffer_rgba())     # a copy: the grid is drawn again next
+        pending.append(encoder.submit(_encode_png, rgba, out / fname))
         written.append(fname)
-    if history_best is not None and not (stop is not None and stop.is_set()):
-        fig = _figure(figsize=(6.5, 4))
-        ax = fig.subplots()
-        hb = np.atleast_2d(history_best.T).T
-        for k in range(hb.shape[1]):
-            ax.plot(np.arange(1, hb.shape[0] + 1), hb[:, k], lw=1, alpha=0.8 if hb.shape[1] > 1 else 1)
-        ax.set_yscale("log")
-        ax.set_xlabel("iteration")
-        ax.set_ylabel("best J (rad)")
-        ax.set_title("Convergence of the gain search")
-        ax.grid(alpha=0.3, which="both")
-        fig.tight_layout()
-        fig.savefig(out / "convergence.png", dpi=110)
-        written.append("convergence.png")
     return written
 
 
@@ -269,7 +300,7 @@ def write_heldout_figure(heldout: dict, out: Path) -> str:
         ax.tick_params(axis="x", labelsize=8)
     fig.suptitle(f"Held-out grid: {heldout['count']} scenarios")
     fig.tight_layout()
-    fig.savefig(out / "heldout.png", dpi=110)
+    fig.savefig(out / "heldout.png", dpi=DPI)
     return "heldout.png"
 
 
@@ -325,5 +356,5 @@ def write_pareto_figure(front: dict, out: Path) -> str:
     axes[0].legend(fontsize=7)
     fig.suptitle("Tracking error against torque: the front of the max_torque sweep")
     fig.tight_layout()
-    fig.savefig(out / "pareto.png", dpi=110)
+    fig.savefig(out / "pareto.png", dpi=DPI)
     return "pareto.png"
