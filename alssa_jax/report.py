@@ -161,16 +161,15 @@ def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None,
     without the GIL): the same bytes as savefig. stop: a threading.Event; once set no further
     figure is started (the caller checks it).
     """
-    from concurrent.futures import ThreadPoolExecutor, wait
+    from concurrent.futures import ThreadPoolExecutor
 
+    pending = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="alssa_jax-png") as encoder:
-        pending = []
-        try:
-            written = _write_joint_figures(trajs, out, stop, encoder, pending)
-        finally:
-            wait(pending)                 # no PNG is still being written once this returns
-        for done in pending:              # an encoding error (a full disk) raised here
-            done.result()
+        written = _write_joint_figures(
+            trajs, out, stop, lambda rgba, path: pending.append(encoder.submit(_encode_png, rgba, path)))
+    # leaving the pool waited for every PNG, also when drawing raised
+    for done in pending:                  # an encoding error (a full disk) raised here
+        done.result()
     if history_best is not None and not (stop is not None and stop.is_set()):
         fig = _figure(figsize=(6.5, 4))
         ax = fig.subplots()
@@ -188,8 +187,8 @@ def write_figures(trajs: dict[str, Trajectory], history_best: np.ndarray | None,
     return written
 
 
-def _write_joint_figures(trajs, out: Path, stop, encoder, pending: list) -> list[str]:
-    """Figures 2-6 drawn on one grid; each one's PNG encoded by `encoder` (futures in pending)."""
+def _write_joint_figures(trajs, out: Path, stop, save_png) -> list[str]:
+    """Figures 2-6 drawn on one grid; save_png(rgba, path) writes each one's pixels."""
     written = []
     ref = next(iter(trajs.values()))
     # drawn at the PNG's dpi (savefig(dpi=) would set it while it draws; the layout below is in
@@ -229,7 +228,7 @@ def _write_joint_figures(trajs, out: Path, stop, encoder, pending: list) -> list
         suptitle.set_text(title)
         fig.canvas.draw()
         rgba = np.array(fig.canvas.buffer_rgba())     # a copy: the grid is drawn again next
-        pending.append(encoder.submit(_encode_png, rgba, out / fname))
+        save_png(rgba, out / fname)
         written.append(fname)
     return written
 

@@ -14,7 +14,8 @@ compiled by this host's XLA:GPU for the target (benchmarks/_gpu_target.py). The 
 with its two host calls (the progress line and the Ctrl-C flag) as the FFI calls of
 `alssa_jax.host_ffi` into its CUDA handlers, registered without their check (it needs a GPU;
 row "host_calls": "ffi"); where the bridge cannot be built, without them ("none"): a compile-only
-build cannot lower a Python host callback (JAX needs a GPU client for it, jax-ml/jax#23971). Per program: lower and compile seconds on this host, and
+build cannot lower a Python host callback (JAX needs a GPU client for it, jax-ml/jax#23971).
+Per program: lower and compile seconds on this host, and
 from ptxas the kernels, the most registers a thread and the spill bytes; for the rollout kernel
 (XLA's own Triton build) its registers, spills and, with a cuobjdump (pip install triton), the
 SASS instructions of its time-step loop. A program that fails to build is a row with its error: the point of a preflight is
@@ -75,13 +76,9 @@ def _traced_search(cfg: Config, lanes: int, optimizer: str):
     # the progress line and Ctrl-C flag as FFI calls into the bridge's CUDA handlers, as
     # alssa-tune builds them on a GPU (without a C compiler: the search without them)
     host_calls = host_ffi.assume_cuda_for_compile_only()
-    if host_calls:
-        relay = search._Relay()
-        fn = search.make_search(engine, controller, optimizer, relay, cfg.search.progress_every,
-                                stop=relay)
-    else:
-        fn = search.make_search(engine, controller, optimizer, None, cfg.search.progress_every,
-                                stop=None)
+    relay = search._Relay() if host_calls else None
+    fn = search.make_search(engine, controller, optimizer, relay, cfg.search.progress_every,
+                            stop=relay)
     limits = search.run_limits(cfg, cfg.search.runs)
     total = cfg.search.runs if limits is None else limits.shape[0]
     with engine.precision():
