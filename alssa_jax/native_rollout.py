@@ -228,12 +228,7 @@ def _write_index(index: Path, native: NativeFunction) -> None:
     entry = {"so": native.path.name, "n_in": native.n_in, "n_out": native.n_out,
              "dtype": str(native.dtype), "tree": str(tree),
              "outputs": [[list(leaf.shape), str(np.dtype(leaf.dtype))] for leaf in leaves]}
-    try:
-        tmp = index.with_name(f".{index.name}.{os.getpid()}")
-        tmp.write_text(json.dumps(entry))
-        os.replace(tmp, index)
-    except OSError:
-        pass                                   # the index only saves time
+    _write_index_file(index, json.dumps(entry))
 
 
 def _from_index(index: Path, kind: str, lanes: int) -> NativeFunction | None:
@@ -241,8 +236,8 @@ def _from_index(index: Path, kind: str, lanes: int) -> NativeFunction | None:
     unreadable, or its shared object is gone, or its outputs do not rebuild its recorded tree."""
     try:
         entry = json.loads(index.read_text())
-        so = cache_dir() / entry["so"]
-        if not (so.name.startswith("rollout-") and so.suffix == ".so" and so.is_file()):
+        so = _cached_so(entry["so"])
+        if so is None:
             return None
         leaves = [jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype)) for shape, dtype in entry["outputs"]]
         out_type = OUTPUT_TYPES[kind]
@@ -285,19 +280,33 @@ def _compile_jaxpr(closed_jaxpr, lanes: int) -> tuple[Path, float]:
     which shared object it became (cache_root()/native-index/<jaxpr key>: the .so's name)."""
     index = writable_dir("native-index") / _jaxpr_key(closed_jaxpr, lanes)
     try:
-        so = cache_dir() / index.read_text().strip()
-        if so.name.startswith("rollout-") and so.suffix == ".so" and so.is_file():
+        so = _cached_so(index.read_text().strip())
+        if so is not None:
             return so, 0.0
     except OSError:
         pass
     path, seconds = compile_c(jaxpr_to_c.emit_c(closed_jaxpr, SYMBOL, lanes=lanes))
+    _write_index_file(index, path.name)
+    return path, seconds
+
+
+def _cached_so(name: str) -> Path | None:
+    """cache_dir()/name if it is a rollout's shared object there (a bare file name), else None
+    (an index entry's target, checked before it is loaded)."""
+    so = cache_dir() / name
+    return (so if so.name == name and name.startswith("rollout-") and so.suffix == ".so"
+            and so.is_file() else None)
+
+
+def _write_index_file(index: Path, text: str) -> None:
+    """text into the index file, atomically (a temporary beside it, renamed); failures ignored:
+    the index only saves time."""
     try:
         tmp = index.with_name(f".{index.name}.{os.getpid()}")
-        tmp.write_text(path.name)
+        tmp.write_text(text)
         os.replace(tmp, index)
     except OSError:
-        pass                                   # the index only saves time
-    return path, seconds
+        pass
 
 
 def load(closed_jaxpr, *, lanes: int | None = None) -> NativeFunction:
