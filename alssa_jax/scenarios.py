@@ -48,7 +48,13 @@ def grid_size(ranges: Mapping[str, tuple[float, float]], max_points: int = 729) 
     """How many points `grid` makes: 3^n for n varying fields if that fits max_points, else
     2^n corners + the centre (which may exceed max_points: `grid` then refuses)."""
     n = sum(1 for lo, hi in ranges.values() if hi > lo)
-    return 3 ** n if 3 ** n <= max_points else 2 ** n + 1
+    return 3 ** n if _three_levels(n, max_points) else 2 ** n + 1
+
+
+def _three_levels(varying: int, max_points: int) -> bool:
+    """Whether the grid of `varying` fields takes each at three levels (3^n points fit), else
+    at its two ends plus the centre point."""
+    return 3 ** varying <= max_points
 
 
 def grid(ranges: Mapping[str, tuple[float, float]], max_points: int = 729) -> dict[str, np.ndarray]:
@@ -56,7 +62,7 @@ def grid(ranges: Mapping[str, tuple[float, float]], max_points: int = 729) -> di
     check_ranges(ranges)
     varying = [n for n, (lo, hi) in ranges.items() if hi > lo]
     fixed = {n: float(lo) for n, (lo, hi) in ranges.items() if not hi > lo}
-    if 3 ** len(varying) <= max_points:          # the rule grid_size counts
+    if _three_levels(len(varying), max_points):
         levels = {n: (ranges[n][0], 0.5 * (ranges[n][0] + ranges[n][1]), ranges[n][1]) for n in varying}
         points = list(itertools.product(*(levels[n] for n in varying)))
     else:
