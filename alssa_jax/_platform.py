@@ -14,9 +14,9 @@ the process on a flag it does not know.
 The flags only touch the CPU backend; GPU runs ignore them. Set ALSSA_JAX_NO_XLA_FLAGS=1 to leave
 XLA_FLAGS untouched.
 
-trace_platform() is the platform programs are built for: JAX's default one, or inside
-`building_for("gpu")` the one named (to trace and compile a GPU's program on a host without one,
-as benchmarks/gpu_compile_only.py does). The choices made at trace time (auto.resolve, the chain
+trace_platform() is the platform programs are built for: JAX's default one, that of the device
+`jax.default_device` names in this thread, or inside `building_for("gpu")` the one named (to trace
+and compile a GPU's program on a host without one, as benchmarks/gpu_compile_only.py does). The choices made at trace time (auto.resolve, the chain
 output assembly, the kernel's interpreter) read it.
 """
 
@@ -115,13 +115,26 @@ _BUILDING_FOR: contextvars.ContextVar[str | None] = contextvars.ContextVar("alss
 
 def trace_platform() -> str:
     """The platform programs traced now are built for: "cpu", "gpu", ... (`building_for`'s, else
-    jax.default_backend(), which initialises JAX's backends)."""
+    that of the device `jax.default_device` names in this thread, else jax.default_backend(), which
+    initialises JAX's backends). So on a GPU host, work inside `jax.default_device(cpu)` resolves
+    and traces for the CPU it runs on."""
     named = _BUILDING_FOR.get()
     if named is not None:
         return named
     import jax
 
+    device = jax.config.jax_default_device
+    if device is not None:
+        name = device if isinstance(device, str) else getattr(device, "platform", None)
+        if isinstance(name, str):
+            name = name.lower()
+            return "gpu" if name in ("cuda", "rocm") else name
     return jax.default_backend()
+
+
+def building_for_active() -> bool:
+    """Whether this thread is inside `building_for` (a named platform, not JAX's)."""
+    return _BUILDING_FOR.get() is not None
 
 
 @contextlib.contextmanager

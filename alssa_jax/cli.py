@@ -684,14 +684,16 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
         "evaluation_seconds": evaluation_seconds,   # the trajectories, their compilation included
         "wall_seconds": wall,
         "device": getattr(jax.devices()[0], "device_kind", str(jax.devices()[0])),
-        "platform": jax.default_backend(), "num_devices": cfg.search.devices or jax.device_count(),
+        "platform": engine.platform,               # where the search ran (native: the host CPU)
+        "num_devices": cfg.search.devices or jax.device_count(),
         "host_cpu": cpu_name(), "cpu_count": os.cpu_count(),
         "versions": _versions(),
         "population": cfg.search.population, "iterations": cfg.search.iterations,
         "horizon": cfg.sim.horizon, "dt": cfg.sim.dt, "precision": cfg.sim.precision,
         "resolved": resolution.as_dict(),          # the search's [sim] path and why
         "host_calls": host_ffi.summary(),          # FFI calls (cacheable) or Python callbacks
-        "evaluation": {k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
+        "evaluation": {**{k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
+                       "platform": evaluator.platform},
         "runs": runs, "optimizer_summary": comparison,
         "refinement": refine_record(main.refinement, main.gain_names),
         "metrics": {n: {f: np.asarray(getattr(m, f)).tolist() for f in m._fields} for n, m in metrics.items()},
@@ -856,7 +858,8 @@ def _heldout(engine, evaluator, controller: str, optimizer: str, tuned: dict, qu
             "applied_fields": list(applied_fields(table)), "scenarios": table_points(table),
             "gains": {n: dict(zip(names, map(float, g))) for n, g in gain_sets.items()},
             "nominal_tuned_is_tuned": cfg.scenarios.count == 0, "nominal_search": nominal_search,
-            "evaluation": {k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
+            "evaluation": {**{k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
+                       "platform": evaluator.platform},
             "torque_limit": list(cfg.plant.torque_limit), "max_torque": list(cfg.objective.max_torque),
             "gain_sets": sets,
             "nominal": {n: {"J": v["J"][0], "peak_torque": v["peak_torque"][0],

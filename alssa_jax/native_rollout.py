@@ -58,6 +58,10 @@ from .types import Metrics, Scenario, Task, Trajectory
 
 SYMBOL = "alssa_rollout"
 TAKES_SOURCE = True     # make_*_fn(..., source=): an Engine's objects are found again without a trace
+# The rollouts are C on the host CPU, so an Engine runs the programs around them there on any host
+# (Engine.placement): on a GPU host too they are CPU programs that call the C through an FFI call
+# (which JAX's cache stores), not GPU programs with a Python callback and two copies a call.
+RUNS_ON_HOST_CPU = True
 # XLA options for the programs around this executor's rollouts (the search loop, the evaluation
 # wrappers): all their arithmetic is the optimiser's update and packing, the rollouts are the C, so
 # LLVM's optimisation buys nothing there. The paper's search program compiled in 0.24 s against

@@ -13,11 +13,18 @@ Precision: an Engine computes in its config's `sim.precision` inside `with engin
 constructing or using one. `engine.activate()` is the explicit, process-global switch for code
 that traces `metrics_fn` outside those entry points (the compiled search).
 
+Placement: the native executor's rollouts are C on the host CPU, so its Engine's programs run on
+the host's CPU device on any host (`engine.device`; `with engine.placement():`, which the entry
+points and the search enter: a thread-local `jax.default_device`). On a GPU host they are then
+CPU programs with an FFI call, which JAX's cache stores. ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1
+keeps them on JAX's default device (GPU programs calling the C through a Python callback).
+
 The shared types (Metrics, Scenario, Trajectory, Task) live in `types.py` and are re-exported.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 import os
@@ -30,6 +37,7 @@ import numpy as np
 from .closed_loop import (MetricSums, accumulate, finish, rollout_metrics,  # noqa: F401
                           rollout_trajectory, zero_sums)
 from . import auto
+from ._platform import building_for_active, trace_platform
 from .arguments import batch_gains, check_scenario_type, single_gains
 from .cache import enable_compilation_cache
 from .config import Config, load_config, to_toml
@@ -102,6 +110,31 @@ class Engine:
         """Context manager: JAX computes in this engine's precision inside (scoped x64)."""
         return jax.enable_x64(self.x64)
 
+    @property
+    def device(self):
+        """The device this engine's programs run on: the host's CPU device where the executor's
+        rollouts run on the host CPU (native: RUNS_ON_HOST_CPU) and JAX's default device is
+        another (a GPU host); None (JAX's default device) otherwise, under a device mesh
+        (`sharding.use_devices`), inside `building_for` (compile-only builds), or with
+        ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1."""
+        if (not getattr(self.executor, "RUNS_ON_HOST_CPU", False) or current_mesh() is not None
+                or os.environ.get("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE") == "1"
+                or building_for_active() or jax.default_backend() == "cpu"):
+            return None
+        return jax.devices("cpu")[0]
+
+    @property
+    def platform(self) -> str:
+        """The platform this engine's programs run on ("cpu", "gpu", ...)."""
+        device = self.device
+        return device.platform if device is not None else trace_platform()
+
+    def placement(self):
+        """Context manager: JAX places (and traces for) this engine's device inside, in this
+        thread (a scoped `jax.default_device`; no effect where `device` is None)."""
+        device = self.device
+        return contextlib.nullcontext() if device is None else jax.default_device(device)
+
     def activate(self) -> None:
         """Set JAX's process-global x64 flag to this engine's precision (for code that traces
         `metrics_fn` itself; the engine's own methods use the scoped `precision()`)."""
@@ -112,7 +145,7 @@ class Engine:
         return jnp.float64 if self.x64 else jnp.float32
 
     def scenario(self) -> Scenario:
-        with self.precision():
+        with self.precision(), self.placement():
             return default_scenario(self.cfg)
 
     def controller(self, name: str):
@@ -153,8 +186,9 @@ class Engine:
     def compiler_options(self) -> dict | None:
         """XLA compile options for programs built around this engine's rollouts (the executor's
         COMPILER_OPTIONS: native C asks for no LLVM optimisation of the code around it), or None.
-        On the CPU only: on a GPU host they are unmeasured, and the defaults stay."""
-        if jax.default_backend() != "cpu":
+        For CPU programs only (this engine's platform, or the one being built for): on a GPU
+        they are unmeasured, and the defaults stay."""
+        if self.platform != "cpu":
             return None
         return getattr(self.executor, "COMPILER_OPTIONS", None)
 
@@ -201,7 +235,7 @@ class Engine:
         """Compile, without running, controller `name`'s trajectory for the config's gain and
         scenario shapes, so that a later `trajectory(name, ...)` call does not compile (alssa-tune
         does this in a background thread while the search runs)."""
-        with self.precision():
+        with self.precision(), self.placement():
             self._jit("trajectory", name).lower(self.gains(name), default_scenario(self.cfg)).compile()
 
     def evaluate(self, name: str, gains_batch, scenarios: Scenario | None = None) -> Metrics:
@@ -213,7 +247,7 @@ class Engine:
         names = self.controller(name).gain_names
         gains_batch = batch_gains(gains_batch, name, names, where="Engine.evaluate")
         check_scenario_type(scenarios, "Engine.evaluate", "scenarios")
-        with self.precision():
+        with self.precision(), self.placement():
             gains = self.gains(name, gains_batch)
             batch = jax.tree_util.tree_leaves(gains)[0].shape[0]
             scenarios = broadcast_scenario(default_scenario(self.cfg) if scenarios is None
@@ -225,7 +259,7 @@ class Engine:
         None: the config's gains)."""
         params = single_gains(params, name, self.controller(name).gain_names, where="Engine.trajectory")
         check_scenario_type(scenario, "Engine.trajectory", "scenario")
-        with self.precision():
+        with self.precision(), self.placement():
             scenario = default_scenario(self.cfg) if scenario is None else scenario
             return self._jit("trajectory", name)(self.gains(name, params), scenario)
 

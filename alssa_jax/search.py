@@ -214,30 +214,37 @@ def _search_key(engine: Engine, controller: str, optimizer: str, runs: int) -> t
 
 
 def compiled_search(engine: Engine, controller: str, optimizer: str, runs: int):
-    """The compiled search for these shapes, built once per engine: (executable, relay, seconds)."""
+    """The compiled search for these shapes, built once per engine on its device (`placement`):
+    (executable, relay, seconds)."""
     key = _search_key(engine, controller, optimizer, runs)
     if key not in engine.cache:
-        cfg = engine.cfg
-        # A second engine's evosax search on the algorithm object cached by the first failed
-        # ("compiled for 9 inputs but called with 4"): a fresh object for each compiled search.
-        # Only where evosax is loaded already (get_strategy loads it for its strategies):
-        # importing it costs 0.56 s that an ALSSA search does not need.
-        evosax_adapter = sys.modules.get(f"{__package__}.evosax_strategies")
-        if evosax_adapter is not None:
-            evosax_adapter._algorithm.cache_clear()
-        relay = _Relay()
-        search = make_search(engine, controller, optimizer, relay, cfg.search.progress_every,
-                             stop=relay)
-        limits = run_limits(cfg, runs)
-        total = runs if limits is None else limits.shape[0]
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(total))
-        limits = None if limits is None else jnp.asarray(limits, engine.dtype)
-        bound = jnp.zeros(len(engine.controllers[controller].gain_names), engine.dtype)
-        t0 = time.perf_counter()
-        executable = search.lower(keys, limits, bound, bound, strategy_params(cfg, optimizer)).compile(
-            compiler_options=engine.compiler_options)
-        engine.cache[key] = (executable, relay, time.perf_counter() - t0)
+        with engine.placement():
+            engine.cache[key] = _compile_search(engine, controller, optimizer, runs)
     return engine.cache[key]
+
+
+def _compile_search(engine: Engine, controller: str, optimizer: str, runs: int):
+    """compiled_search's build: (executable, relay, seconds)."""
+    cfg = engine.cfg
+    # A second engine's evosax search on the algorithm object cached by the first failed
+    # ("compiled for 9 inputs but called with 4"): a fresh object for each compiled search.
+    # Only where evosax is loaded already (get_strategy loads it for its strategies):
+    # importing it costs 0.56 s that an ALSSA search does not need.
+    evosax_adapter = sys.modules.get(f"{__package__}.evosax_strategies")
+    if evosax_adapter is not None:
+        evosax_adapter._algorithm.cache_clear()
+    relay = _Relay()
+    search = make_search(engine, controller, optimizer, relay, cfg.search.progress_every,
+                         stop=relay)
+    limits = run_limits(cfg, runs)
+    total = runs if limits is None else limits.shape[0]
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(total))
+    limits = None if limits is None else jnp.asarray(limits, engine.dtype)
+    bound = jnp.zeros(len(engine.controllers[controller].gain_names), engine.dtype)
+    t0 = time.perf_counter()
+    executable = search.lower(keys, limits, bound, bound, strategy_params(cfg, optimizer)).compile(
+        compiler_options=engine.compiler_options)
+    return executable, relay, time.perf_counter() - t0
 
 
 def _check_runs_and_seed(runs, seed) -> None:
@@ -286,31 +293,32 @@ def run_search(engine: Engine, controller: str | None = None, optimizer: str | N
     seed = cfg.search.seed if seed is None else seed
     runs = cfg.search.runs if runs is None else runs
     _check_runs_and_seed(runs, seed)
-    params = strategy_params(cfg, optimizer)
     engine.activate()
-    lower, upper = search_bounds(engine, controller, lower, upper)
     log_space = cfg.search.log_space
-    if log_space:
-        if not (np.all(np.asarray(lower) > 0)):
-            raise ValueError(f"run_search: search.log_space needs lower > 0, got {np.asarray(lower).tolist()}")
-        lower, upper = jnp.log(lower), jnp.log(upper)
     limits = run_limits(cfg, runs)
     fresh = _search_key(engine, controller, optimizer, runs) not in engine.cache
-    executable, relay, compile_s = compiled_search(engine, controller, optimizer, runs)
     seeds = tuple(seed + i for i in range(runs))
     if limits is not None:                    # a sweep: the same seeds for every limit
         seeds = seeds * (limits.shape[0] // runs)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
-    relay.target = Progress(cfg.search.iterations, label, enabled=not quiet)
-    relay.stop = stop
-    t0 = time.perf_counter()
-    try:
-        states, hist = executable(keys, None if limits is None else jnp.asarray(limits, engine.dtype),
-                                  lower, upper, params)
-        jax.block_until_ready(hist)
-    finally:
-        relay.target, relay.stop = None, None
-    run_s = time.perf_counter() - t0
+    with engine.placement():                  # the engine's device (native: the host CPU)
+        params = strategy_params(cfg, optimizer)
+        lower, upper = search_bounds(engine, controller, lower, upper)
+        if log_space:
+            if not (np.all(np.asarray(lower) > 0)):
+                raise ValueError(f"run_search: search.log_space needs lower > 0, got {np.asarray(lower).tolist()}")
+            lower, upper = jnp.log(lower), jnp.log(upper)
+        executable, relay, compile_s = compiled_search(engine, controller, optimizer, runs)
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+        relay.target = Progress(cfg.search.iterations, label, enabled=not quiet)
+        relay.stop = stop
+        t0 = time.perf_counter()
+        try:
+            states, hist = executable(keys, None if limits is None else jnp.asarray(limits, engine.dtype),
+                                      lower, upper, params)
+            jax.block_until_ready(hist)
+        finally:
+            relay.target, relay.stop = None, None
+        run_s = time.perf_counter() - t0
     done = int(np.asarray(states.iteration)[0])
     interrupted = done < cfg.search.iterations
     if interrupted and not quiet:

@@ -25,7 +25,8 @@ export ALSSA_JAX_CACHE=$PWD/runs/cache
 # 1f. issue 13 item 4: whether GPU programs call the host through the FFI bridge's CUDA handlers
 #     (then JAX's persistent cache can store the search: stage 1's second run compiles nothing), or
 #     why they keep Python callbacks (host_ffi._check_cuda failed)
-#     (a crash: the stages after it run with ALSSA_JAX_NO_FFI=1, as before the bridge)
+#     (a crash: the stages after it run with ALSSA_JAX_NO_FFI=1, as before the bridge); then the
+#     native executor's programs on the host CPU device
 if want 1f; then
 timeout $(left 25) python3 -c "
 import time
@@ -39,6 +40,24 @@ with _platform.building_for('gpu'):
 tail -4 runs/ffi-check.log | tee -a runs_gpu.log
 # a check that failed cleanly leaves the GPU programs on callbacks by itself (the CPU ones keep the bridge)
 grep -q "^GPU host calls:" runs/ffi-check.log || { export ALSSA_JAX_NO_FFI=1; echo "ALSSA_JAX_NO_FFI=1 from here" | tee -a runs_gpu.log; }
+# the native executor's programs (the float64 evaluation, a native search) run on the host's CPU
+# device (Engine.placement): a short native engine here; if it fails, the stages after it keep them
+# on the GPU (ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1, as before)
+timeout $(left 55) python3 -c "
+import time
+t0 = time.perf_counter()
+import numpy as np
+import alssa_jax
+from alssa_jax.config import load_config
+cfg = load_config('configs/smoke.toml', overrides=['sim.backend=chain', 'sim.executor=native',
+                                                  'sim.precision=float64', 'sim.horizon=0.05'])
+engine = alssa_jax.get_engine(cfg)
+m, tr = engine.evaluate('gftsm', np.ones((3, 4))), engine.trajectory('gftsm')
+print('native engine on:', engine.platform, 'J', float(np.asarray(m.objective)[0]), 'steps', len(np.asarray(tr.e)))
+print(f'native engine check (two C builds): {time.perf_counter() - t0:.2f} s')
+" > runs/native-check.log 2>&1; echo "exit $?" >> runs/native-check.log
+tail -3 runs/native-check.log | tee -a runs_gpu.log
+grep -q "^native engine on: cpu" runs/native-check.log || { export ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1; echo "ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1 from here" | tee -a runs_gpu.log; }
 save
 fi
 # 1. issue 13: the paper's protocol through the CLI with NO overrides (sim.* = "auto": kernel, float32

@@ -124,7 +124,8 @@ def test_cli_prints_the_choice_and_writes_it_to_result_json(host, tmp_path, caps
     assert result["resolved"]["executor"] == "scan" and result["resolved"]["precision"] == "float32"
     assert "without a C compiler" in result["resolved"]["reason"]
     assert result["precision"] == "float32"
-    assert result["evaluation"] == {"backend": "chain", "executor": "scan", "precision": "float64"}
+    assert result["evaluation"] == {"backend": "chain", "executor": "scan", "precision": "float64",
+                                    "platform": "cpu"}
     assert sim_of(load_config(out / "config.toml")) == ("chain", "scan", "float32")   # reproducible
 
 
@@ -185,6 +186,30 @@ def test_gpu_with_a_broken_toolchain_evaluates_on_the_scan(host, monkeypatch):
         monkeypatch.undo()
         toolchain._toolchain_id.cache_clear()
     assert native_rollout.toolchain_works()
+
+
+def test_default_device_cpu_on_a_gpu_host_resolves_and_traces_for_the_cpu(host):
+    """On a GPU host, work inside `jax.default_device(cpu)` runs on the CPU: the config resolves
+    for it (native C, not the Triton kernel) and the chain assembles as on a CPU; in a thread
+    without the context (JAX's is thread-local), and after it, the GPU again."""
+    import threading
+
+    from alssa_jax import chain
+    from alssa_jax._platform import trace_platform
+
+    host("gpu")
+    assert trace_platform() == "gpu" and chain._stack_mode() == "concat"
+    for device in (jax.devices("cpu")[0], "cpu"):
+        with jax.default_device(device):
+            assert trace_platform() == "cpu" and chain._stack_mode() == "dus"
+            assert sim_of(auto.resolve(Config())[0]) == ("chain", "native", "float32")
+            seen = []
+            thread = threading.Thread(target=lambda: seen.append(trace_platform()))
+            thread.start()
+            thread.join()
+            assert seen == ["gpu"]
+    assert trace_platform() == "gpu"
+    assert sim_of(auto.resolve(Config())[0]) == ("chain", "kernel", "float32")
 
 
 def test_building_for_gpu_traces_the_gpu_program_on_this_host(host):

@@ -7,6 +7,7 @@ errors, and the FFI calls in compile-only GPU builds."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -110,6 +111,63 @@ def test_results_equal_the_python_callbacks(monkeypatch):
     np.testing.assert_array_equal(with_ffi.best_objective, with_callbacks.best_objective)
     np.testing.assert_array_equal(with_ffi.history_best, with_callbacks.history_best)
     np.testing.assert_array_equal(with_ffi.history_food, with_callbacks.history_food)
+
+
+@needs_bridge
+def test_a_native_engine_on_a_gpu_host_runs_cpu_programs_with_ffi_calls(monkeypatch):
+    """The native executor's rollouts are C on the host CPU: on a GPU host its Engine places its
+    programs on the CPU device (Engine.placement), so they lower with FFI calls (which JAX's
+    cache stores), not as GPU programs with Python callbacks; the same results as on a CPU host.
+    ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1 keeps the default device (and the callbacks)."""
+    from alssa_jax import _platform
+    from alssa_jax.rollout import Engine
+    from alssa_jax.types import broadcast_scenario
+
+    cfg = load_config(SMOKE, overrides=[*NATIVE, "search.iterations=3", "search.population=4",
+                                        "sim.horizon=0.05"])
+    on_cpu_host = search.run_search(alssa_jax.get_engine(cfg), quiet=True)
+    trajectory = alssa_jax.get_engine(cfg).trajectory("gftsm")
+
+    def targets(text):            # the custom calls of a lowered (StableHLO) or compiled (HLO) text
+        found = re.findall(r'custom_call @([\w.$]+)|custom_call_target="([^"]+)"', text)
+        return {lowered or compiled for lowered, compiled in found}
+
+    def lowered_metrics(engine):
+        with engine.precision(), engine.placement():
+            gains = engine.gains("gftsm", np.ones((3, 4)))
+            return targets(engine._jit("metrics", "gftsm").lower(
+                gains, broadcast_scenario(engine.scenario(), 3)).as_text())
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")   # a GPU host, as far as we ask
+    monkeypatch.setattr(host_ffi.ctypes, "CDLL", _no_cuda_driver(host_ffi.ctypes.CDLL))
+    traced_for = []               # the platform each C rollout call is traced for
+    rollout_fn = host_ffi.rollout_fn
+    monkeypatch.setattr(host_ffi, "rollout_fn", lambda *a, **k: (
+        traced_for.append(_platform.trace_platform()), rollout_fn(*a, **k))[1])
+    engine = Engine(cfg)                                         # traced afresh
+    assert engine.device == jax.devices("cpu")[0] and engine.platform == "cpu"
+    assert engine.compiler_options == native_rollout.COMPILER_OPTIONS
+    with engine.placement():
+        assert _platform.trace_platform() == "cpu"
+    assert _platform.trace_platform() == "gpu"
+    assert lowered_metrics(engine) == {host_ffi.ROLLOUT_TARGET}
+    placed = search.run_search(engine, quiet=True)
+    executable = search.compiled_search(engine, cfg.search.controller, cfg.search.optimizer, 1)[0]
+    assert targets(executable.as_text()) == {host_ffi.ROLLOUT_TARGET, host_ffi.FLAG_TARGET,
+                                             host_ffi.REPORT_TARGET}
+    np.testing.assert_array_equal(placed.best_gains, on_cpu_host.best_gains)
+    np.testing.assert_array_equal(placed.history_best, on_cpu_host.history_best)
+    for a, b in zip(engine.trajectory("gftsm"), trajectory):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(engine.evaluate("gftsm", np.ones((2, 4))).objective,
+                                  alssa_jax.get_engine(cfg).evaluate("gftsm", np.ones((2, 4))).objective)
+    engine.compile_trajectory("rbf_fntsm")
+    assert len(traced_for) >= 5 and set(traced_for) == {"cpu"}   # metrics x2, search, trajectory x2
+
+    monkeypatch.setenv("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE", "1")
+    engine = Engine(cfg)
+    assert engine.device is None and engine.platform == "gpu" and engine.compiler_options is None
+    assert lowered_metrics(engine) == {"xla_ffi_python_cpu_callback"}
 
 
 @needs_bridge
