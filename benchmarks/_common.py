@@ -84,7 +84,7 @@ def compile_metrics(engine, controller: str, gains):
     """The engine's batched metrics rollout compiled for `gains` (B, D) and the config's scenario.
 
     Returns (compiled, gains pytree, scenarios, compile seconds); call it and read the results
-    inside `with engine.precision():` (the caller's block), as tracing was.
+    inside `with engine.precision(), engine.placement():` (the caller's block), as tracing was.
     """
     import jax
     import numpy as np

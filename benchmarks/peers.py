@@ -89,7 +89,8 @@ def measure_c_peer(cfg: Config, controller: str, gains, threads: int, repeats: i
 
 def measure_jax(cfg: Config, controller: str, gains, repeats: int) -> tuple[dict, np.ndarray]:
     engine = Engine(cfg)
-    with engine.precision():   # trace, compile and run in the engine's precision (scoped x64)
+    # trace, compile and run in the engine's precision (scoped x64), on its device (native: the CPU)
+    with engine.precision(), engine.placement():
         compiled, g, scen, compile_s = compile_metrics(engine, controller, gains)
         out = jax.block_until_ready(compiled(g, scen))   # warm-up
         run_s, cpu_s = _timed(lambda: jax.block_until_ready(compiled(g, scen)), repeats)

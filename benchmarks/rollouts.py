@@ -30,7 +30,7 @@ def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
     engine = Engine(cfg)
     rng = np.random.default_rng(0)
     gains = rng.uniform(0.5, 2.5, size=(batch, len(engine.controllers[controller].gain_names)))
-    with engine.precision():   # trace, compile and run in the config's precision
+    with engine.precision(), engine.placement():   # the config's precision, the engine's device
         compiled, g, scen, compile_s = compile_metrics(engine, controller, gains)
         jax.block_until_ready(compiled(g, scen))  # warm-up
         times = []
