@@ -1,7 +1,9 @@
 """`sim.backend`, `sim.executor` and `sim.precision` = "auto": the fastest validated path here.
 
-    GPU (jax.default_backend() == "gpu"): backend chain, executor kernel (the one-kernel
-        rollout), float32 for the search;
+    GPU (jax.default_backend() == "gpu"): backend chain, float32 for the search, executor
+        kernel (the one-kernel rollout); but native (compiled C on the host's cores) when the
+        host has a C compiler and the search's rollouts an iteration fit one round of its vector
+        lanes (`native_fits_one_round`: e.g. the paper's 30 on 16 cores x 16 float32 lanes);
     CPU with a C compiler: chain + native (compiled C from the jaxpr) in float32 (a vector call
         runs twice the rollouts of float64: on a 2-core AVX-512 CPU, batch 30 over 10 s, 1.9e7
         against 9.9e6 arm-steps/s; the paper's search 7.3 s against 14.8 s);
@@ -19,9 +21,20 @@ float64:
 (compiled C on the host CPU) when the search ran native C, or ran the one-kernel rollout on a GPU
 host with a C compiler; otherwise the scan executor.
 
+Why native beats the kernel at a small batch on a GPU host (an estimate from records of other
+machines; `gpu_session.sh` stages 1 and 1k measure both there): one kernel step is latency-bound,
+6.5 us at batch 30 on an H100 (../shared/gpu-records/2026-12-15-h100), whatever the batch up to
+about a thousand; one round of the native C over the host's lanes took 1.5 us (AVX2, 8 float32
+lanes, 2-core AMD EPYC: peers-epyc-cpu.json, 30 rollouts in 3.05 us = two rounds) and 3.2 us
+(AVX-512, 16 lanes, 2-core Intel Xeon: peers-cpu.json, 30 in one round), so a batch that fits one
+round (rollouts <= lanes x cores) steps two to four times faster on the host, and a larger batch
+goes to the GPU, whose step time stays flat while the host's grows by a round every lanes x cores.
+
 Public API
 ----------
 resolve(cfg) -> (Config, Resolution)   cfg with every "auto" of [sim] replaced; why
+rollouts_per_iteration(cfg) -> int     the rollouts one search iteration evaluates in one batch
+native_fits_one_round(cfg, precision)  (rollouts, one round of the host's lanes x cores, fits)
 evaluation_config(cfg) -> Config       the resolved config of the float64 final evaluation
 platform() -> str                      jax.default_backend() (the query tests monkeypatch)
 """
@@ -29,6 +42,7 @@ platform() -> str                      jax.default_backend() (the query tests mo
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 
 from .config import AUTO, Config, ConfigError
@@ -79,6 +93,40 @@ def _c_toolchain_works() -> bool:
     return toolchain_works()
 
 
+def rollouts_per_iteration(cfg: Config) -> int:
+    """The rollouts one search iteration evaluates as one batch: population x runs x scenarios x
+    sweep values (several optimisers search one after another)."""
+    return (cfg.search.population * cfg.search.runs * max(1, cfg.scenarios.count)
+            * max(1, len(cfg.objective.max_torque_sweep)))
+
+
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, else os.cpu_count())."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _native_lanes(precision: str) -> int:
+    """Rollouts one native vector call runs in `precision` here (0: scalar C)."""
+    import numpy as np
+
+    from .native_rollout import lanes_for
+
+    try:
+        return lanes_for(np.float32 if precision == "float32" else np.float64)
+    except ConfigError:
+        return 0
+
+
+def native_fits_one_round(cfg: Config, precision: str) -> tuple[int, int, bool]:
+    """(rollouts an iteration, rollouts one round of native C holds here = vector lanes x
+    cores, whether they fit): where they do, on a GPU host, auto picks native (module doc)."""
+    rollouts, round_size = rollouts_per_iteration(cfg), _native_lanes(precision) * host_cores()
+    return rollouts, round_size, 0 < rollouts <= round_size
+
+
 def resolve(cfg: Config) -> tuple[Config, Resolution]:
     """cfg with sim.backend / executor / precision "auto" replaced by this host's fastest
     validated choice (explicit values kept), and the Resolution saying what and why."""
@@ -89,6 +137,8 @@ def resolve(cfg: Config) -> tuple[Config, Resolution]:
     on_gpu = platform() in GPU_PLATFORMS
     why = []
     backend = sim.backend if sim.backend != AUTO else "chain"
+    search_precision = sim.precision if sim.precision != AUTO else (
+        "float32" if backend == "chain" else "float64")
     executor = sim.executor
     if executor == AUTO:
         if cfg.search.refine_steps > 0:
@@ -98,8 +148,27 @@ def resolve(cfg: Config) -> tuple[Config, Resolution]:
             executor = "scan"
             why.append(f"backend {backend} runs only on the scan executor")
         elif on_gpu:
-            executor = "kernel"
-            why.append("GPU: the one-kernel rollout")
+            from ._platform import building_for_active
+
+            rollouts, round_size, fits = native_fits_one_round(cfg, search_precision)
+            executor, note = "kernel", ""
+            if building_for_active():        # a compile-only build: the GPU's program, not this host's
+                pass
+            elif round_size == 0:
+                note = " (no vector lanes here for the native path)"
+            elif not fits:
+                note = (f" ({rollouts} rollouts an iteration, more than one round of compiled C on "
+                        f"this host's cores holds: {round_size})")
+            elif not _c_toolchain_works():
+                note = " (no C compiler here that builds the native path)"
+            else:
+                executor = "native"
+                why.append(f"GPU host, {rollouts} rollouts an iteration fit one round of compiled "
+                           f"C on this host's {host_cores()} cores x {round_size // host_cores()} "
+                           f"lanes: estimated faster than the latency-bound kernel at this batch "
+                           f"(sim.executor = \"kernel\" for the GPU)")
+            if executor == "kernel":
+                why.append("GPU: the one-kernel rollout" + note)
         else:
             cc = _c_compiler()
             executor = "native" if cc else "scan"
@@ -137,4 +206,5 @@ def evaluation_config(cfg: Config) -> Config:
     return cfg.replace(sim=dataclasses.replace(cfg.sim, precision="float64", executor=executor))
 
 
-__all__ = ["Resolution", "resolve", "evaluation_config", "platform", "GPU_PLATFORMS"]
+__all__ = ["Resolution", "resolve", "evaluation_config", "platform", "GPU_PLATFORMS",
+           "rollouts_per_iteration", "native_fits_one_round", "host_cores"]

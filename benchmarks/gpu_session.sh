@@ -4,17 +4,17 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1f 1 1n 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1f 1 1k 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
 SAVE=${OUT:-/tmp/out}; unset OUT
-save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu-1 runs/paper-gpu-2 runs/paper-gpu-native runs/paper-gpu-lanes8 runs/robust-gpu runs_gpu.log 2>/dev/null; }
+save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu-1 runs/paper-gpu-2 runs/paper-gpu-kernel-1 runs/paper-gpu-kernel-2 runs/paper-gpu-lanes8 runs/robust-gpu runs_gpu.log 2>/dev/null; }
 BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1f 1 1n 1t 2 3 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1f 1 1k 1t 2 3 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -60,39 +60,42 @@ tail -3 runs/native-check.log | tee -a runs_gpu.log
 grep -q "^native engine on: cpu" runs/native-check.log || { export ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1; echo "ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1 from here" | tee -a runs_gpu.log; }
 save
 fi
-# 1. issue 13: the paper's protocol through the CLI with NO overrides (sim.* = "auto": kernel, float32
-#    search, float64 evaluation), cold and then a second run of the same config (<= 20 s / <= 12 s)
+# 1. issue 13: the paper's protocol through the CLI with NO overrides (sim.* = "auto": float32 search,
+#    float64 evaluation; the search in native C on this host's cores if its 30 rollouts fit one
+#    round of their vector lanes, else the kernel: auto.py), cold and then a second run (<= 20 s / <= 12 s)
 if want 1; then
 for run in 1 2; do
   t0=$(date +%s.%N)
-  timeout $(left $(( run == 1 ? 150 : 200 ))) python3 -m alssa_jax.cli --config configs/paper.toml \
+  timeout $(left $(( run == 1 ? 120 : 165 ))) python3 -m alssa_jax.cli --config configs/paper.toml \
     --out runs/paper-gpu-$run --force --quiet 2>&1 | tail -14 | tee -a runs_gpu.log
   echo "paper.toml run $run: process wall $(wall $t0) s" | tee -a runs_gpu.log
   save
 done
 fi
-# 1n. issue 13: the same protocol with the search in compiled C on this host's cores (sim.executor =
-#     native): at batch 30 every rollout fits one round of the CPU's vector lanes (4 groups of 8), so
-#     it may beat the latency-bound kernel; this decides what "auto" should pick on a GPU host
-if want 1n; then
-t0=$(date +%s.%N)
-timeout $(left 230) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu-native --force --quiet \
-  --set sim.executor=native 2>&1 | tail -3 | tee -a runs_gpu.log
-echo "paper.toml executor=native: process wall $(wall $t0) s" | tee -a runs_gpu.log
-save
+# 1k. issue 13: the same protocol with the search on the GPU (sim.executor = kernel), cold and a
+#     second run: the other side of auto's choice at batch 30 (stage 1 may have picked native C),
+#     and whether a second GPU run loads its search from the cache (result.json compile_seconds)
+if want 1k; then
+for run in 1 2; do
+  t0=$(date +%s.%N)
+  timeout $(left $(( run == 1 ? 255 : 310 ))) python3 -m alssa_jax.cli --config configs/paper.toml \
+    --out runs/paper-gpu-kernel-$run --force --quiet --set sim.executor=kernel 2>&1 | tail -3 | tee -a runs_gpu.log
+  echo "paper.toml executor=kernel run $run: process wall $(wall $t0) s" | tee -a runs_gpu.log
+  save
+done
 fi
 # 1t. issue 13: the Python part of building the GPU's search program (make_search + trace), which
 #     no cache saves: 1.0 s traced on the 2-core AMD EPYC (trace-time-cpu.json), on this host's CPU?
 if want 1t; then
-timeout $(left 240) python3 benchmarks/trace_time.py --cases gpu:paper --repeat 3 2>&1 | tail -5 | tee -a runs_gpu.log
+timeout $(left 330) python3 benchmarks/trace_time.py --cases gpu:paper --repeat 3 2>&1 | tail -5 | tee -a runs_gpu.log
 save
 fi
-# 2. issue 14: the robust protocol S = 64 x N = 30 x T = 500 x 10 s (9.6e9 arm-steps), goal <= 2 min;
-#    the [sim] of robust-cpu.toml (native C) replaced by "auto" (the kernel here)
+# 2. issue 14: the robust protocol S = 64 x N = 30 x T = 500 x 10 s (9.6e9 arm-steps), goal <= 2 min
+#    on one H100: the [sim] of robust-cpu.toml (native C) replaced by the kernel
 if want 2; then
 t0=$(date +%s.%N)
-timeout $(left 330) python3 -m alssa_jax.cli --config configs/robust-cpu.toml --out runs/robust-gpu --force --quiet \
-  --set sim.backend=auto --set sim.executor=auto --set sim.precision=auto \
+timeout $(left 420) python3 -m alssa_jax.cli --config configs/robust-cpu.toml --out runs/robust-gpu --force --quiet \
+  --set sim.backend=chain --set sim.executor=kernel --set sim.precision=auto \
   --set scenarios.count=64 --set search.population=30 --set search.iterations=500 --set sim.horizon=10 \
   --set scenarios.heldout=false 2>&1 | tail -8 | tee -a runs_gpu.log
 echo "robust protocol: process wall $(wall $t0) s" | tee -a runs_gpu.log
@@ -101,15 +104,15 @@ fi
 # 3. issue 13: the one-kernel rollout's throughput per batch (goal >= 8e9 arm-steps/s at 65 536),
 #    a rollout a thread (kernel_lanes = 1) and a joint a thread (kernel_lanes = 8, item 3)
 if want 3; then
-timeout $(left 385) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,65536 \
+timeout $(left 480) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,960,65536 \
   --precision float32 --backends pallas --kernel-lanes 1,8 --tag gpu-pallas 2>&1 | tail -9 | tee -a runs_gpu.log
 save
 fi
 # 3b. the paper's protocol with the multi-lane kernel (second run: the cache is warm for the rest)
 if want 3b; then
 t0=$(date +%s.%N)
-timeout $(left 420) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu-lanes8 --force --quiet \
-  --set sim.kernel_lanes=8 2>&1 | tail -3 | tee -a runs_gpu.log
+timeout $(left 510) python3 -m alssa_jax.cli --config configs/paper.toml --out runs/paper-gpu-lanes8 --force --quiet \
+  --set sim.executor=kernel --set sim.kernel_lanes=8 2>&1 | tail -3 | tee -a runs_gpu.log
 echo "paper.toml kernel_lanes=8: process wall $(wall $t0) s" | tee -a runs_gpu.log
 save
 fi
@@ -118,14 +121,15 @@ fi
 #    (the protocol's) and 960
 if want 4; then
 for b in 30 960; do
-  timeout $(left $(( b == 30 ? 450 : 475 ))) python3 benchmarks/peers.py --horizon 1.0 --batch $b --methods c,jax \
+  timeout $(left $(( b == 30 ? 520 : 530 ))) python3 benchmarks/peers.py --horizon 1.0 --batch $b --methods c,jax \
     --backends chain --executors kernel,native --precisions float32,float64 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 done
 fi
 # 5. issues 12/13: K = 1 vs K = 32 independent seeds in one batch (20 iterations: the ratio is the point)
 if want 5; then
-timeout $(left 505) python3 benchmarks/protocol.py --runs 1,32 --quiet --set search.iterations=20 2>&1 | tail -4 | tee -a runs_gpu.log
+timeout $(left 535) python3 benchmarks/protocol.py --runs 1,32 --quiet --set search.iterations=20 \
+  --set sim.executor=kernel 2>&1 | tail -4 | tee -a runs_gpu.log
 save
 fi
 # 6. issue 12: every optimiser x 30 seeds as one batch against one seed (goal <= 2x on the GPU), the
@@ -138,7 +142,7 @@ if want 6 && [ "$(rem)" -gt 75 ]; then
     opts=(--set 'search.optimizers=["alssa","ssa","alssa_corrected","random_search"]')
   fi
   r=$(rem); timeout $(( r - 20 )) python3 benchmarks/optimisers.py --skip-functions --problems paper \
-    --set sim.horizon=1.0 --set search.iterations=20 --seed-timing all ${opts[@]+"${opts[@]}"} 2>&1 \
+    --set sim.horizon=1.0 --set search.iterations=20 --set sim.executor=kernel --seed-timing all ${opts[@]+"${opts[@]}"} 2>&1 \
     | grep -E "seeds vs 1 seed|^tuning:|wrote|Error|error" | tee -a runs_gpu.log
   save
 fi

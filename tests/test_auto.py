@@ -9,7 +9,7 @@ import pytest
 
 from alssa_jax import auto, native_rollout, toolchain
 from alssa_jax.cli import main
-from alssa_jax.config import Config, ConfigError, SearchConfig, SimConfig, load_config
+from alssa_jax.config import Config, ConfigError, ScenariosConfig, SearchConfig, SimConfig, load_config
 from alssa_jax.rollout import get_engine
 
 from conftest import HOST_RESOLVE
@@ -20,14 +20,18 @@ SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.toml"
 @pytest.fixture
 def host(monkeypatch):
     """The real resolution (conftest pins the suite to the reference path), on a chosen host:
-    host("cpu" | "gpu", compiler=True | False)."""
+    host("cpu" | "gpu", compiler=True | False, cores=2, lanes=8) (lanes: float32 rollouts a
+    native vector call runs; float64 half as many)."""
     monkeypatch.setattr(auto, "resolve", HOST_RESOLVE)
     monkeypatch.delenv("CC", raising=False)
 
-    def use(platform: str, compiler: bool = True):
+    def use(platform: str, compiler: bool = True, cores: int = 2, lanes: int = 8):
         monkeypatch.setattr(jax, "default_backend", lambda: platform)
         monkeypatch.setattr(toolchain.shutil, "which",
                             lambda name: f"/usr/bin/{name}" if compiler else None)
+        monkeypatch.setattr(auto, "host_cores", lambda: cores)
+        monkeypatch.setattr(auto, "_native_lanes",
+                            lambda precision: lanes if precision == "float32" else lanes // 2)
 
     return use
 
@@ -71,6 +75,39 @@ def test_gpu_is_chain_kernel_float32_and_evaluates_in_float64_in_c_on_the_host(h
     # an explicit scan search evaluates on the scan, as on a CPU
     scan = Config(sim=SimConfig(executor="scan"))
     assert sim_of(auto.evaluation_config(scan)) == ("chain", "scan", "float64")
+
+
+def test_a_gpu_host_searches_a_batch_that_fits_one_round_of_its_lanes_in_native_c(host):
+    """On a GPU host, a search whose rollouts an iteration fit one round of native C (lanes x
+    cores) runs native on the host; a larger one, or one without a C compiler, the kernel; a
+    compile-only build (building_for) always builds the kernel."""
+    from alssa_jax._platform import building_for
+
+    host("gpu", cores=16, lanes=16)                     # 256 float32 rollouts a round
+    cfg, why = auto.resolve(Config())                   # the paper's 30
+    assert sim_of(cfg) == ("chain", "native", "float32")
+    assert "30 rollouts an iteration fit one round" in why.reason and "16 cores x 16 lanes" in why.reason
+    assert sim_of(auto.evaluation_config(Config())) == ("chain", "native", "float64")
+    assert auto.native_fits_one_round(Config(), "float32") == (30, 256, True)
+    for big in (Config(search=SearchConfig(population=257)),
+                Config(search=SearchConfig(runs=9)),                        # 9 x 30 = 270
+                Config(scenarios=ScenariosConfig(count=64))):               # the robust protocol
+        cfg, why = auto.resolve(big)
+        assert sim_of(cfg) == ("chain", "kernel", "float32")
+        assert "more than one round of compiled C on this host's cores holds: 256" in why.reason
+    assert sim_of(auto.resolve(Config(search=SearchConfig(population=256)))[0])[1] == "native"
+    # explicit float64: half the lanes, so 128 a round
+    assert sim_of(auto.resolve(Config(sim=SimConfig(precision="float64")))[0]) == ("chain", "native", "float64")
+    assert sim_of(auto.resolve(Config(sim=SimConfig(precision="float64"),
+                                      search=SearchConfig(population=129)))[0])[1] == "kernel"
+    assert sim_of(auto.resolve(Config(sim=SimConfig(executor="kernel")))[0])[1] == "kernel"
+    with building_for("gpu"):
+        assert sim_of(auto.resolve(Config())[0]) == ("chain", "kernel", "float32")
+    host("gpu", cores=16, lanes=16, compiler=False)
+    cfg, why = auto.resolve(Config())
+    assert sim_of(cfg) == ("chain", "kernel", "float32") and "no C compiler" in why.reason
+    host("gpu", cores=16, lanes=0)                      # no SIMD: scalar C, no round to fill
+    assert sim_of(auto.resolve(Config())[0])[1] == "kernel"
 
 
 def test_gpu_without_a_compiler_evaluates_in_float64_on_the_scan(host):
