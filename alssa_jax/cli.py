@@ -51,11 +51,12 @@ STOP_GRACE_S = 0.6                # after the first signal, how long the run may
 # the first output line's estimate only (peers.py). Native: the paper protocol's search, 1.5e8
 # arm-steps, by the host's vector register: 64 bytes (AVX-512, Intel Xeon) 7.3 s in float32 and
 # 14.8 s in float64, 32 bytes (AVX2, AMD EPYC) 11.3 s and 26.1 s
-# (benchmarks/results/paper-cpu-auto*; scalar C, no SIMD: unmeasured, the AVX2 rate halved).
+# (benchmarks/results/paper-cpu-auto*); scalar C (no SIMD; ALSSA_JAX_NATIVE_LANES=0): 1.8e6 and
+# 1.4e6 arm-steps/s at batch 30 on the AMD EPYC (rollouts.py, 1 s, measured once, no record).
 CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5}
 NATIVE_ARM_STEPS_PER_S = {("float32", 16): 2.0e7, ("float64", 8): 1.0e7,     # by vector lanes
                           ("float32", 8): 1.3e7, ("float64", 4): 5.7e6,
-                          ("float32", 0): 6.5e6, ("float64", 0): 2.9e6}
+                          ("float32", 0): 1.8e6, ("float64", 0): 1.4e6}
 
 
 def _cpu_rate(sim) -> float:
@@ -64,7 +65,7 @@ def _cpu_rate(sim) -> float:
         from .jaxpr_to_c import default_lanes
 
         lanes = default_lanes(sim.precision)
-        return NATIVE_ARM_STEPS_PER_S.get((sim.precision, lanes), 2.9e6)
+        return NATIVE_ARM_STEPS_PER_S.get((sim.precision, lanes), 1.4e6)
     return CPU_ARM_STEPS_PER_S.get((sim.backend, sim.executor, sim.precision), 1.8e5)
 
 

@@ -207,7 +207,7 @@ def test_ctrl_c_while_importing_exits_130_without_a_traceback(tmp_path):
 
 
 @pytest.mark.parametrize("lanes32, rate32, rate64", [(16, 2.0e7, 1.0e7), (8, 1.3e7, 5.7e6),
-                                                     (0, 6.5e6, 2.9e6)])
+                                                     (0, 1.8e6, 1.4e6)])
 def test_estimate_uses_the_native_rate_of_the_hosts_vector_width(monkeypatch, lanes32, rate32, rate64):
     from types import SimpleNamespace
 
