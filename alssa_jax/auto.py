@@ -24,11 +24,14 @@ host with a C compiler; otherwise the scan executor.
 Why native beats the kernel at a small batch on a GPU host (an estimate from records of other
 machines; `gpu_session.sh` stages 1 and 1k measure both there): one kernel step is latency-bound,
 6.5 us at batch 30 on an H100 (../shared/gpu-records/2026-12-15-h100), whatever the batch up to
-about a thousand; one round of the native C over the host's lanes took 1.5 us (AVX2, 8 float32
-lanes, 2-core AMD EPYC: peers-epyc-cpu.json, 30 rollouts in 3.05 us = two rounds) and 3.2 us
-(AVX-512, 16 lanes, 2-core Intel Xeon: peers-cpu.json, 30 in one round), so a batch that fits one
-round (rollouts <= lanes x cores) steps two to four times faster on the host, and a larger batch
-goes to the GPU, whose step time stays flat while the host's grows by a round every lanes x cores.
+about a thousand; one round of the native C over the host's lanes takes 1.2-1.4 us (AVX2, 8 float32
+lanes, 2-core AMD EPYC: 2 to 16 rollouts a step in 1.23-1.37 us, 30 in 2.41 us = two rounds;
+benchmarks/results/rollouts-native-lanes8-cpu.json) and 3.2 us (AVX-512, 16 lanes, 2-core Intel
+Xeon: peers-cpu.json, 30 in one round), so a batch that fits one round (rollouts <= lanes x cores)
+steps two to five times faster on the host, and a larger batch goes to the GPU, whose step time
+stays flat while the host's grows by a round every lanes x cores rollouts. (Narrower calls do not
+help: a round took 1.2 us scalar, 1.7 us at 2 lanes and 2.6 us at 4, whose transcendentals miss
+libmvec; rollouts-native-lanes{0,2,4}-cpu.json.)
 
 Public API
 ----------

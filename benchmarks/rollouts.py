@@ -41,8 +41,13 @@ def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
             times.append(time.perf_counter() - t0)
     run_s = float(np.median(times))
     steps = batch * cfg.sim.num_steps
+    native_lanes = None
+    if engine.cfg.sim.executor == "native":      # rollouts a C vector call runs (0: scalar C)
+        from alssa_jax.native_rollout import lanes_for
+        native_lanes = lanes_for(engine.dtype)
     return {"batch": batch, "backend": cfg.sim.backend, "executor": engine.cfg.sim.executor,
-            "kernel_lanes": cfg.sim.kernel_lanes, "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,
+            "kernel_lanes": cfg.sim.kernel_lanes, "native_lanes": native_lanes,
+            "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,
             "horizon_s": cfg.sim.horizon, "compile_s": compile_s, "run_s": run_s,
             "arm_steps_per_s": steps / run_s, "us_per_step": 1e6 * run_s / cfg.sim.num_steps,
             "finite": int(np.isfinite(np.asarray(out.objective)).sum())}
