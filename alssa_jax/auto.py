@@ -29,9 +29,10 @@ lanes, 2-core AMD EPYC: 2 to 16 rollouts a step in 1.23-1.37 us, 30 in 2.41 us =
 benchmarks/results/rollouts-native-lanes8-cpu.json) and 3.2 us (AVX-512, 16 lanes, 2-core Intel
 Xeon: peers-cpu.json, 30 in one round), so a batch that fits one round (rollouts <= lanes x cores)
 steps two to five times faster on the host, and a larger batch goes to the GPU, whose step time
-stays flat while the host's grows by a round every lanes x cores rollouts. (Narrower calls do not
-help: a round took 1.2 us scalar, 1.7 us at 2 lanes and 2.6 us at 4, whose transcendentals miss
-libmvec; rollouts-native-lanes{0,2,4}-cpu.json.)
+stays flat while the host's grows by a round every lanes x cores rollouts. A round costs about
+the same at any width (latency-bound): 1.2 us scalar, 1.2-1.3 us at 4 lanes (libmvec's SSE4
+variant), 1.7 us at 2 (no 2-lane float32 variant: libm lane by lane);
+rollouts-native-lanes{0,2,4}-cpu.json.
 
 Public API
 ----------

@@ -321,13 +321,20 @@ def _libmvec():
         return None
 
 
+# libmvec's ISA letter by vector width in bits: SSE4 (xmm), AVX2 (ymm), AVX-512 (zmm)
+MVEC_ISA_BY_BITS = {128: "b", 256: "d", 512: "e"}
+
+
 def _mvec_symbol(fn: str, arity: int, lanes: int, float32: bool) -> str | None:
-    """libmvec's name for `fn` on `lanes` lanes, if this host's libmvec has it."""
+    """libmvec's name for `fn` on `lanes` lanes, if this host's libmvec has it: the variant of the
+    vector's width (narrower than the host's register too: 4 float32 lanes on an AVX2 host call
+    the SSE4 variant, whose lanes otherwise went one by one through libm)."""
     isa = _vector_isa()
     lib = _libmvec()
-    if isa is None or lib is None or isa[0] * 8 != lanes * (32 if float32 else 64):
+    bits = lanes * (32 if float32 else 64)
+    if isa is None or lib is None or bits > isa[0] * 8 or bits not in MVEC_ISA_BY_BITS:
         return None
-    sym = f"_ZGV{isa[1]}N{lanes}{'v' * arity}_{fn}{'f' if float32 else ''}"
+    sym = f"_ZGV{MVEC_ISA_BY_BITS[bits]}N{lanes}{'v' * arity}_{fn}{'f' if float32 else ''}"
     return sym if hasattr(lib, sym) else None
 
 

@@ -154,6 +154,27 @@ def test_scan_stacked_outputs(lanes):
     np.testing.assert_allclose(fn(rows), want, rtol=1e-13, atol=1e-15)
 
 
+@pytest.mark.skipif(jaxpr_to_c._vector_isa() is None or jaxpr_to_c._libmvec() is None,
+                    reason="no AVX2/AVX-512 or no libmvec here")
+def test_a_narrower_vector_calls_the_libmvec_variant_of_its_width():
+    """2 float64 lanes (128 bits) call libmvec's SSE4 variant, as the host's full width calls its
+    own; before, a call narrower than the register went lane by lane through libm (a round of the
+    float32 rollout at 4 lanes: 2.6 us against 1.2 us). Both equal the scalar C."""
+    jax.config.update("jax_enable_x64", True)
+    x = jnp.asarray([0.3, -1.2, 0.0])
+    closed = jax.make_jaxpr(_stacked_probe)(x)
+    full = jaxpr_to_c.default_lanes(np.float64)
+    assert "_ZGVbN2v_tanh(" in jaxpr_to_c.emit_c(closed, "f", lanes=2)
+    letter = jaxpr_to_c.MVEC_ISA_BY_BITS[full * 64]
+    assert f"_ZGV{letter}N{full}v_tanh(" in jaxpr_to_c.emit_c(closed, "f", lanes=full)
+    assert f"N{2 * full}v_tanh(" not in jaxpr_to_c.emit_c(closed, "f", lanes=2 * full)  # wider: libm
+    rows = np.stack([np.asarray(x) * (1.0 + 0.2 * r) for r in range(11)])
+    scalar = native_rollout.load(closed, lanes=0)(rows)
+    for lanes in (2, full):
+        np.testing.assert_allclose(native_rollout.load(closed, lanes=lanes)(rows), scalar,
+                                   rtol=1e-14, atol=1e-15)
+
+
 def test_lanes_equal_scalar_c():
     """The vector build (libmvec transcendentals) against one row a call, every metric."""
     engine = get_engine(_cfg("native"))
