@@ -16,8 +16,9 @@ XLA_FLAGS untouched.
 
 trace_platform() is the platform programs are built for: JAX's default one, that of the device
 `jax.default_device` names in this thread, or inside `building_for("gpu")` the one named (to trace
-and compile a GPU's program on a host without one, as benchmarks/gpu_compile_only.py does). The choices made at trace time (auto.resolve, the chain
-output assembly, the kernel's interpreter) read it.
+and compile a GPU's program on a host without one, as benchmarks/gpu_compile_only.py does). The
+choices made at trace time (auto.resolve, the chain output assembly, the kernel's interpreter)
+read it.
 """
 
 from __future__ import annotations

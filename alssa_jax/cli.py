@@ -693,8 +693,7 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
         "horizon": cfg.sim.horizon, "dt": cfg.sim.dt, "precision": cfg.sim.precision,
         "resolved": resolution.as_dict(),          # the search's [sim] path and why
         "host_calls": host_ffi.summary(),          # FFI calls (cacheable) or Python callbacks
-        "evaluation": {**{k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
-                       "platform": evaluator.platform},
+        "evaluation": _evaluation_record(evaluator),
         "runs": runs, "optimizer_summary": comparison,
         "refinement": refine_record(main.refinement, main.gain_names),
         "metrics": {n: {f: np.asarray(getattr(m, f)).tolist() for f in m._fields} for n, m in metrics.items()},
@@ -763,6 +762,14 @@ def _run(cfg, out: Path, quiet: bool, stop: threading.Event | None = None, *,
         lines += [f"  {p['max_torque']:>8.4g} N m -> J {p['J']:.4e}, peak {p['peak_torque']:.4g}"
                   for p in pareto["points"]]
     return "\n".join(lines)
+
+
+def _evaluation_record(evaluator) -> dict:
+    """The float64 evaluation's path in a record: its [sim] backend, executor and precision, and
+    the platform its programs ran on (native: the host CPU, also on a GPU host)."""
+    sim = evaluator.cfg.sim
+    return {"backend": sim.backend, "executor": sim.executor, "precision": sim.precision,
+            "platform": evaluator.platform}
 
 
 def overlap_compile() -> bool:
@@ -859,8 +866,7 @@ def _heldout(engine, evaluator, controller: str, optimizer: str, tuned: dict, qu
             "applied_fields": list(applied_fields(table)), "scenarios": table_points(table),
             "gains": {n: dict(zip(names, map(float, g))) for n, g in gain_sets.items()},
             "nominal_tuned_is_tuned": cfg.scenarios.count == 0, "nominal_search": nominal_search,
-            "evaluation": {**{k: getattr(evaluator.cfg.sim, k) for k in ("backend", "executor", "precision")},
-                       "platform": evaluator.platform},
+            "evaluation": _evaluation_record(evaluator),
             "torque_limit": list(cfg.plant.torque_limit), "max_torque": list(cfg.objective.max_torque),
             "gain_sets": sets,
             "nominal": {n: {"J": v["J"][0], "peak_torque": v["peak_torque"][0],
