@@ -26,9 +26,10 @@ machines; `gpu_session.sh` stages 1 and 1k measure both there): one kernel step 
 6.5 us at batch 30 on an H100 (../shared/gpu-records/2026-12-15-h100), whatever the batch up to
 about a thousand; one round of the native C over the host's lanes takes 1.2-1.4 us (AVX2, 8 float32
 lanes, 2-core AMD EPYC: 2 to 16 rollouts a step in 1.23-1.37 us, 30 in 2.41 us = two rounds;
-benchmarks/results/rollouts-native-lanes8-cpu.json) and 3.2 us (AVX-512, 16 lanes, 2-core Intel
-Xeon: peers-cpu.json, 30 in one round), so a batch that fits one round (rollouts <= lanes x cores)
-steps two to five times faster on the host, and a larger batch goes to the GPU, whose step time
+benchmarks/results/rollouts-native-lanes8-cpu.json) and about 1.5 us (AVX-512, 16 lanes, 2-core
+Intel Xeon: the paper's search, 30 rollouts in one round, 7.3 s for 5e6 steps; measured once, no
+record; cli.NATIVE_ROUND_US), so a batch that fits one round (rollouts <= lanes x cores) steps
+four to five times faster on the host, and a larger batch goes to the GPU, whose step time
 stays flat while the host's grows by a round every lanes x cores rollouts. A round costs about
 the same at any width (latency-bound): 1.2 us scalar, 1.2-1.3 us at 4 lanes (libmvec's SSE4
 variant), 1.7 us at 2 (no 2-lane float32 variant: libm lane by lane);
@@ -112,7 +113,7 @@ def host_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _native_lanes(precision: str) -> int:
+def native_lanes(precision: str) -> int:
     """Rollouts one native vector call runs in `precision` here (0: scalar C)."""
     import numpy as np
 
@@ -127,7 +128,7 @@ def _native_lanes(precision: str) -> int:
 def native_fits_one_round(cfg: Config, precision: str) -> tuple[int, int, bool]:
     """(rollouts an iteration, rollouts one round of native C holds here = vector lanes x
     cores, whether they fit): where they do, on a GPU host, auto picks native (module doc)."""
-    rollouts, round_size = rollouts_per_iteration(cfg), _native_lanes(precision) * host_cores()
+    rollouts, round_size = rollouts_per_iteration(cfg), native_lanes(precision) * host_cores()
     return rollouts, round_size, 0 < rollouts <= round_size
 
 
@@ -211,4 +212,4 @@ def evaluation_config(cfg: Config) -> Config:
 
 
 __all__ = ["Resolution", "resolve", "evaluation_config", "platform", "GPU_PLATFORMS",
-           "rollouts_per_iteration", "native_fits_one_round", "host_cores"]
+           "rollouts_per_iteration", "native_fits_one_round", "native_lanes", "host_cores"]

@@ -47,26 +47,43 @@ EXIT_NO_FINITE = 3
 EXIT_INTERRUPTED = 130            # 128 + SIGINT; SIGTERM gives 143
 STOP_GRACE_S = 0.6                # after the first signal, how long the run may take to stop itself
 
-# Search arm-steps per second measured on a 2-core CPU, by (backend, executor, precision), for
-# the first output line's estimate only (peers.py). Native: the paper protocol's search, 1.5e8
-# arm-steps, by the host's vector register: 64 bytes (AVX-512, Intel Xeon) 7.3 s in float32 and
-# 14.8 s in float64, 32 bytes (AVX2, AMD EPYC) 11.3 s and 26.1 s
-# (benchmarks/results/paper-cpu-auto*); scalar C (no SIMD; ALSSA_JAX_NATIVE_LANES=0): 1.8e6 and
-# 1.4e6 arm-steps/s at batch 30 on the AMD EPYC (rollouts.py, 1 s, measured once, no record).
+# For the first output line's estimate only. The scan paths: search arm-steps per second measured
+# on a 2-core CPU (peers.py).
 CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5}
-NATIVE_ARM_STEPS_PER_S = {("float32", 16): 2.0e7, ("float64", 8): 1.0e7,     # by vector lanes
-                          ("float32", 8): 1.3e7, ("float64", 4): 5.7e6,
-                          ("float32", 0): 1.8e6, ("float64", 0): 1.4e6}
+# Native C: the microseconds of one round (every vector call of a step, one a core), by (precision,
+# lanes), the model auto.py's GPU-host choice uses. The paper's search (5e6 steps of 30 rollouts):
+# 8 float32 lanes 11.5 s in two rounds on the 2-core AMD EPYC (paper-cpu-auto/), 16 lanes 7.3 s in
+# one on the 2-core Intel Xeon (AVX-512; float64 8 lanes 14.8 s in two), float64 4 lanes 26.1 s in
+# four on the EPYC (measured once, no record); at 4 float32 / 2 float64 lanes and scalar
+# (ALSSA_JAX_NATIVE_LANES) 1.2-1.5 us (rollouts-native-lanes*-cpu.json and one float64 run, EPYC).
+NATIVE_ROUND_US = {("float32", 16): 1.46, ("float64", 8): 1.48, ("float32", 8): 1.15,
+                   ("float64", 4): 1.3, ("float32", 4): 1.25, ("float64", 2): 1.34,
+                   ("float32", 0): 1.2, ("float64", 0): 1.49}
+# The one-kernel rollout on one H100 (../shared/gpu-records/2026-12-15-h100, float32): a step is
+# latency-bound at 6.5 us up to about a thousand rollouts; 4.1e9 arm-steps/s at batch 65 536.
+KERNEL_STEP_US, KERNEL_ARM_STEPS_PER_S = 6.5, 4.1e9
 
 
-def _cpu_rate(sim) -> float:
-    """The estimate's search arm-steps per second on this host's CPU for `sim` (resolved)."""
+def _estimate_seconds(cfg) -> tuple[float, str]:
+    """(the search's seconds, where), an estimate for the first output line (resolved cfg). The
+    rollouts of an iteration run at once, so its steps follow one another: iterations x
+    optimisers x steps, each native step a round per lanes x cores rollouts."""
+    import math
+
+    from . import auto
+
+    sim = cfg.sim
+    steps = cfg.search.iterations * max(1, len(cfg.search.optimizers)) * sim.num_steps
     if sim.executor == "native":
-        from .jaxpr_to_c import default_lanes
-
-        lanes = default_lanes(sim.precision)
-        return NATIVE_ARM_STEPS_PER_S.get((sim.precision, lanes), 1.4e6)
-    return CPU_ARM_STEPS_PER_S.get((sim.backend, sim.executor, sim.precision), 1.8e5)
+        lanes, cores = auto.native_lanes(sim.precision), auto.host_cores()
+        rounds = math.ceil(math.ceil(auto.rollouts_per_iteration(cfg) / max(lanes, 1)) / cores)
+        return (steps * rounds * NATIVE_ROUND_US.get((sim.precision, lanes), 1.5) * 1e-6,
+                f"on this host's {cores} cores")
+    if sim.executor == "kernel" and auto.platform() in auto.GPU_PLATFORMS:
+        return (max(steps * KERNEL_STEP_US * 1e-6, cfg.arm_steps() / KERNEL_ARM_STEPS_PER_S),
+                "on an H100")
+    rate = CPU_ARM_STEPS_PER_S.get((sim.backend, sim.executor, sim.precision), 1.8e5)
+    return cfg.arm_steps() / rate, "on a 2-core CPU"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -201,18 +218,16 @@ def _device_problem(cfg) -> str | None:
 
 
 def _estimate_line(cfg, config_path: str) -> str:
-    """The first output line: which config, how big, and a CPU run-time estimate."""
+    """The first output line: which config, how big, and a run-time estimate (resolved cfg)."""
     se = cfg.search
     arm_steps = cfg.arm_steps()
-    rate = _cpu_rate(cfg.sim)
-    est = arm_steps / rate
+    est, where = _estimate_seconds(cfg)
     est_s = ("under 1 s" if est < 1 else f"about {est:.0f} s" if est < 120
              else f"about {est / 60:.0f} min" if est < 7200 else f"about {est / 3600:.1f} h")
     optimizers = ", ".join(se.optimizers) if se.optimizers else se.optimizer
     return (f"alssa-tune: {config_path}: {se.controller} by {optimizers}, N = {se.population}, "
             f"T = {se.iterations}, runs = {se.runs}, {cfg.sim.horizon:g} s at dt = {cfg.sim.dt:g} s: "
-            f"{arm_steps:.3g} arm-steps, search {est_s} on a 2-core CPU "
-            f"(estimate, plus compilation)")
+            f"{arm_steps:.3g} arm-steps, search {est_s} {where} (estimate, plus compilation)")
 
 
 class _PipeSafe:

@@ -1,5 +1,6 @@
 """alssa-tune end to end: every file written, bad configs exit 2, interrupts leave nothing."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ import pytest
 
 import alssa_jax
 from alssa_jax.cli import main
+from alssa_jax.config import load_config
 
 ROOT = Path(__file__).resolve().parent.parent
 SMOKE = ROOT / "configs" / "smoke.toml"
@@ -206,20 +208,33 @@ def test_ctrl_c_while_importing_exits_130_without_a_traceback(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("lanes32, rate32, rate64", [(16, 2.0e7, 1.0e7), (8, 1.3e7, 5.7e6),
-                                                     (0, 1.8e6, 1.4e6)])
-def test_estimate_uses_the_native_rate_of_the_hosts_vector_width(monkeypatch, lanes32, rate32, rate64):
-    from types import SimpleNamespace
+@pytest.mark.parametrize("cores, lanes32, paper32, paper64", [
+    (2, 8, 2 * 1.15, 4 * 1.3),        # the AMD EPYC: 30 rollouts in 2 rounds (float32), 4 (float64)
+    (2, 16, 1 * 1.46, 2 * 1.48),      # the Intel Xeon, AVX-512
+    (16, 16, 1.46, 1.48),             # a GPU host's 16 cores: one round
+    (2, 0, 15 * 1.2, 15 * 1.49)])     # no SIMD: 15 rollouts a core
+def test_the_estimate_counts_native_rounds_of_the_hosts_lanes_and_cores(monkeypatch, cores, lanes32,
+                                                                        paper32, paper64):
+    """The first line's native estimate: iterations x steps x rounds (lanes x cores rollouts a
+    round) x a round's measured time; the paper's protocol is 5e6 steps."""
+    from alssa_jax import auto, cli
 
-    from alssa_jax import cli, jaxpr_to_c
-
-    monkeypatch.setattr(jaxpr_to_c, "default_lanes",
-                        lambda dtype: lanes32 // (2 if str(dtype) == "float64" else 1))
-    native = dict(backend="chain", executor="native")
-    assert cli._cpu_rate(SimpleNamespace(precision="float32", **native)) == rate32
-    assert cli._cpu_rate(SimpleNamespace(precision="float64", **native)) == rate64
-    scan = SimpleNamespace(backend="chain", executor="scan", precision="float32")
-    assert cli._cpu_rate(scan) == cli.CPU_ARM_STEPS_PER_S[("chain", "scan", "float32")]
+    monkeypatch.setattr(auto, "host_cores", lambda: cores)
+    monkeypatch.setattr(auto, "native_lanes", lambda p: lanes32 // (2 if p == "float64" else 1))
+    paper = load_config(os.path.join(ROOT, "configs", "paper.toml"))
+    for precision, want_us in (("float32", paper32), ("float64", paper64)):
+        cfg = paper.replace(sim=dataclasses.replace(paper.sim, backend="chain", executor="native",
+                                                    precision=precision))
+        seconds, where = cli._estimate_seconds(cfg)
+        assert seconds == pytest.approx(5e6 * want_us * 1e-6) and where == f"on this host's {cores} cores"
+    scan = paper.replace(sim=dataclasses.replace(paper.sim, backend="chain", executor="scan",
+                                                 precision="float32"))
+    assert cli._estimate_seconds(scan) == (paper.arm_steps() / cli.CPU_ARM_STEPS_PER_S[("chain", "scan", "float32")],
+                                           "on a 2-core CPU")
+    kernel = paper.replace(sim=dataclasses.replace(paper.sim, backend="chain", executor="kernel",
+                                                   precision="float32"))
+    monkeypatch.setattr(auto, "platform", lambda: "gpu")
+    assert cli._estimate_seconds(kernel) == (pytest.approx(5e6 * 6.5e-6), "on an H100")
 
 
 def test_an_unusable_cache_is_one_warning_line_and_leaves_no_temporary_folder(tmp_path):
