@@ -205,6 +205,12 @@ def _write_joint_figures(trajs, out: Path, stop, save_png) -> list[str]:
         ax.grid(alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
+    # axis labels at fixed places (axes fractions, where matplotlib put them for these figures):
+    # placing them itself measured every tick label of the shared axes at each draw (a fifth of
+    # the joint figures' time)
+    for ax in axes.flat:
+        ax.yaxis.set_label_coords(-0.12, 0.5)
+        ax.xaxis.set_label_coords(0.5, -0.16)
     # fixed margins for this fixed 3 x 2 grid: tight_layout measured every label by drawing
     # the figure once more (1.1 s of the five figures' 3.0 s for a 0.5 s horizon)
     fig.subplots_adjust(left=0.075, right=0.985, bottom=0.065, top=0.92, hspace=0.28, wspace=0.22)
