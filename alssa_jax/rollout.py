@@ -135,6 +135,12 @@ class Engine:
         device = self.device
         return contextlib.nullcontext() if device is None else jax.default_device(device)
 
+    def _on_device(self, tree):
+        """tree's arrays on this engine's device (a user's arrays may be committed to another:
+        jit would follow them there); unchanged where `device` is None."""
+        device = self.device
+        return tree if device is None else jax.device_put(tree, device)
+
     def activate(self) -> None:
         """Set JAX's process-global x64 flag to this engine's precision (for code that traces
         `metrics_fn` itself; the engine's own methods use the scoped `precision()`)."""
@@ -252,7 +258,7 @@ class Engine:
             batch = jax.tree_util.tree_leaves(gains)[0].shape[0]
             scenarios = broadcast_scenario(default_scenario(self.cfg) if scenarios is None
                                            else scenarios, batch)
-            return self._jit("metrics", name)(gains, scenarios)
+            return self._jit("metrics", name)(*self._on_device((gains, scenarios)))
 
     def trajectory(self, name: str, params=None, scenario: Scenario | None = None) -> Trajectory:
         """The full trajectory of one rollout (params: a dict, gains NamedTuple or (D,) vector;
@@ -261,7 +267,7 @@ class Engine:
         check_scenario_type(scenario, "Engine.trajectory", "scenario")
         with self.precision(), self.placement():
             scenario = default_scenario(self.cfg) if scenario is None else scenario
-            return self._jit("trajectory", name)(self.gains(name, params), scenario)
+            return self._jit("trajectory", name)(*self._on_device((self.gains(name, params), scenario)))
 
 
 _ENGINES: dict[str, Engine] = {}

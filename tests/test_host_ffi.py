@@ -324,6 +324,56 @@ def test_a_second_process_reuses_the_compiled_search(tmp_path):
     assert runs[0]["j"] == runs[1]["j"]
 
 
+_TWO_DEVICES = textwrap.dedent("""
+    # Another device is JAX's default, as the GPU is on a GPU host: the native engine's programs,
+    # its outputs and the search still run on the host's CPU device (cpu:0), and arrays a user
+    # committed to the default device (cpu:1) are moved there first.
+    import json, os, sys
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    import jax, numpy as np
+    import alssa_jax
+    from alssa_jax import search
+    from alssa_jax.config import load_config
+    from alssa_jax.rollout import Engine
+    from alssa_jax.types import broadcast_scenario
+    cpu0, other = jax.devices()[:2]
+    jax.config.update("jax_default_device", other)
+    jax.default_backend = lambda: "gpu"          # Engine.device: the host CPU's device
+    cfg = load_config(sys.argv[1], overrides=["sim.backend=chain", "sim.executor=native",
+                                              "sim.precision=float64", "search.iterations=2",
+                                              "search.population=4", "sim.horizon=0.05"])
+    engine = Engine(cfg)
+    gains = jax.device_put(np.ones((3, 4)), other)
+    scen = jax.device_put(broadcast_scenario(engine.scenario(), 3), other)
+    m = engine.evaluate("gftsm", gains, scen)
+    tr = engine.trajectory("gftsm", jax.device_put(np.ones(4), other))
+    result = search.run_search(engine, quiet=True,
+                               lower=jax.device_put(np.full(6, 0.1), other), upper=np.full(6, 3.0))
+    print(json.dumps({"engine": str(engine.device), "metrics": sorted(map(str, m.objective.devices())),
+                      "trajectory": sorted(map(str, tr.e.devices())),
+                      "j": np.asarray(m.objective).tolist(), "best": float(result.best_objective.min())}))
+""")
+
+
+@needs_bridge
+def test_a_native_engine_runs_on_the_cpu_device_when_another_is_the_default(tmp_path):
+    """Two CPU devices, the second JAX's default (as a GPU is): a native engine evaluates, records
+    a trajectory and searches on the first (its `device`), inputs committed to the default device
+    included; the same J as on the default device of a CPU host."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    out = subprocess.run([sys.executable, "-c", _TWO_DEVICES, SMOKE], env=env, cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["engine"] == str(jax.devices("cpu")[0])
+    assert got["metrics"] == got["trajectory"] == [got["engine"]]
+    cfg = load_config(SMOKE, overrides=["sim.backend=chain", "sim.executor=native", "sim.precision=float64",
+                                        "sim.horizon=0.05"])
+    want = alssa_jax.get_engine(cfg).evaluate("gftsm", np.ones((3, 4))).objective
+    np.testing.assert_array_equal(got["j"], np.asarray(want))
+    assert np.isfinite(got["best"])
+
+
 @needs_bridge
 def test_the_c_rollout_under_vmap_equals_a_loop():
     """vmap over the native metrics function: the FFI call gets (K, B, n_in) rows and answers for
