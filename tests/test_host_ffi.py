@@ -374,6 +374,45 @@ def test_a_native_engine_runs_on_the_cpu_device_when_another_is_the_default(tmp_
     assert np.isfinite(got["best"])
 
 
+_GPU_HOST_CLI = textwrap.dedent("""
+    # alssa-tune as on a 16-core GPU host (auto resolves for a GPU; another device is JAX's
+    # default): smoke's 8 rollouts fit one round of native C, so the search and the evaluation run
+    # native on the host's CPU device
+    import os, sys
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    import alssa_jax, jax
+    jax.config.update("jax_default_device", jax.devices()[1])
+    jax.default_backend = lambda: "gpu"
+    from alssa_jax import auto
+    auto.platform, auto.host_cores = (lambda: "gpu"), (lambda: 16)
+    from alssa_jax.cli import main
+    sys.exit(main(["--config", sys.argv[1], "--out", sys.argv[2], "--quiet"]))
+""")
+
+
+@needs_bridge
+def test_alssa_tune_on_a_gpu_host_searches_a_small_batch_natively_on_the_cpu_device(tmp_path):
+    """The default path on a GPU host for a search that fits one round of native C, end to end:
+    the search and the float64 evaluation on the host's CPU device through FFI calls, every file
+    written, and the same gains as on a CPU host."""
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    gpu = subprocess.run([sys.executable, "-c", _GPU_HOST_CLI, SMOKE, str(tmp_path / "gpu")], env=env,
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert gpu.returncode == 0, gpu.stderr[-3000:]
+    assert "GPU host, 8 rollouts an iteration fit one round" in gpu.stdout
+    cpu = subprocess.run([sys.executable, "-m", "alssa_jax.cli", "--config", SMOKE, "--out",
+                          str(tmp_path / "cpu"), "--quiet"], env=env, cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert cpu.returncode == 0, cpu.stderr[-3000:]
+    on_gpu_host, on_cpu_host = (json.loads((tmp_path / d / "result.json").read_text()) for d in ("gpu", "cpu"))
+    assert on_gpu_host["resolved"]["executor"] == "native" and on_gpu_host["platform"] == "cpu"
+    assert on_gpu_host["evaluation"] == {"backend": "chain", "executor": "native", "precision": "float64",
+                                         "platform": "cpu"}
+    assert on_gpu_host["host_calls"] == {"cpu": "ffi"}
+    assert on_gpu_host["best_gains"] == on_cpu_host["best_gains"]
+    assert sorted(p.name for p in (tmp_path / "gpu").iterdir()) == sorted(p.name for p in (tmp_path / "cpu").iterdir())
+
+
 @needs_bridge
 def test_the_c_rollout_under_vmap_equals_a_loop():
     """vmap over the native metrics function: the FFI call gets (K, B, n_in) rows and answers for
