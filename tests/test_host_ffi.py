@@ -324,21 +324,25 @@ def test_a_second_process_reuses_the_compiled_search(tmp_path):
     assert runs[0]["j"] == runs[1]["j"]
 
 
-_TWO_DEVICES = textwrap.dedent("""
-    # Another device is JAX's default, as the GPU is on a GPU host: the native engine's programs,
-    # its outputs and the search still run on the host's CPU device (cpu:0), and arrays a user
-    # committed to the default device (cpu:1) are moved there first.
+# A process whose default JAX device is another than the host CPU's first (cpu:1 of two), and
+# whose backend reads as a GPU: a GPU host, as far as an Engine can tell.
+_AS_ON_A_GPU_HOST = textwrap.dedent("""
     import json, os, sys
     os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    import jax, numpy as np
-    import alssa_jax
+    import alssa_jax, jax
+    other = jax.devices()[1]
+    jax.config.update("jax_default_device", other)
+    jax.default_backend = lambda: "gpu"          # Engine.device: the host CPU's device
+""")
+
+_TWO_DEVICES = _AS_ON_A_GPU_HOST + textwrap.dedent("""
+    # the native engine's programs, its outputs and the search run on the host's CPU device
+    # (cpu:0), and arrays a user committed to the default device (cpu:1) are moved there first
+    import numpy as np
     from alssa_jax import search
     from alssa_jax.config import load_config
     from alssa_jax.rollout import Engine
     from alssa_jax.types import broadcast_scenario
-    cpu0, other = jax.devices()[:2]
-    jax.config.update("jax_default_device", other)
-    jax.default_backend = lambda: "gpu"          # Engine.device: the host CPU's device
     cfg = load_config(sys.argv[1], overrides=["sim.backend=chain", "sim.executor=native",
                                               "sim.precision=float64", "search.iterations=2",
                                               "search.population=4", "sim.horizon=0.05"])
@@ -374,15 +378,9 @@ def test_a_native_engine_runs_on_the_cpu_device_when_another_is_the_default(tmp_
     assert np.isfinite(got["best"])
 
 
-_GPU_HOST_CLI = textwrap.dedent("""
-    # alssa-tune as on a 16-core GPU host (auto resolves for a GPU; another device is JAX's
-    # default): smoke's 8 rollouts fit one round of native C, so the search and the evaluation run
-    # native on the host's CPU device
-    import os, sys
-    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    import alssa_jax, jax
-    jax.config.update("jax_default_device", jax.devices()[1])
-    jax.default_backend = lambda: "gpu"
+_GPU_HOST_CLI = _AS_ON_A_GPU_HOST + textwrap.dedent("""
+    # alssa-tune with auto resolving for a 16-core GPU host: smoke's 8 rollouts fit one round of
+    # native C, so the search and the evaluation run native on the host's CPU device
     from alssa_jax import auto
     auto.platform, auto.host_cores = (lambda: "gpu"), (lambda: 16)
     from alssa_jax.cli import main
