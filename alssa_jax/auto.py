@@ -39,6 +39,7 @@ Public API
 ----------
 resolve(cfg) -> (Config, Resolution)   cfg with every "auto" of [sim] replaced; why
 rollouts_per_iteration(cfg) -> int     the rollouts one search iteration evaluates in one batch
+native_rounds(cfg, precision)          (rollouts, one round's size, rounds a native step takes)
 native_fits_one_round(cfg, precision)  (rollouts, one round of the host's lanes x cores, fits)
 evaluation_config(cfg) -> Config       the resolved config of the float64 final evaluation
 platform() -> str                      jax.default_backend() (the query tests monkeypatch)
@@ -47,6 +48,7 @@ platform() -> str                      jax.default_backend() (the query tests mo
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 
@@ -125,11 +127,20 @@ def native_lanes(precision: str) -> int:
         return 0
 
 
+def native_rounds(cfg: Config, precision: str) -> tuple[int, int, int]:
+    """(rollouts an iteration, rollouts one round of native C holds here = vector lanes x cores
+    (0: no vector lanes), rounds a step takes: its vector calls, or scalar rollouts, over the
+    cores). The model of auto's GPU-host choice and of alssa-tune's first-line estimate."""
+    rollouts, lanes, cores = rollouts_per_iteration(cfg), native_lanes(precision), host_cores()
+    rounds = math.ceil(math.ceil(rollouts / max(lanes, 1)) / cores)
+    return rollouts, lanes * cores, rounds
+
+
 def native_fits_one_round(cfg: Config, precision: str) -> tuple[int, int, bool]:
     """(rollouts an iteration, rollouts one round of native C holds here = vector lanes x
     cores, whether they fit): where they do, on a GPU host, auto picks native (module doc)."""
-    rollouts, round_size = rollouts_per_iteration(cfg), native_lanes(precision) * host_cores()
-    return rollouts, round_size, 0 < rollouts <= round_size
+    rollouts, round_size, rounds = native_rounds(cfg, precision)
+    return rollouts, round_size, round_size > 0 and rounds == 1
 
 
 def resolve(cfg: Config) -> tuple[Config, Resolution]:
@@ -212,4 +223,5 @@ def evaluation_config(cfg: Config) -> Config:
 
 
 __all__ = ["Resolution", "resolve", "evaluation_config", "platform", "GPU_PLATFORMS",
-           "rollouts_per_iteration", "native_fits_one_round", "native_lanes", "host_cores"]
+           "rollouts_per_iteration", "native_rounds", "native_fits_one_round", "native_lanes",
+           "host_cores"]

@@ -68,17 +68,15 @@ def _estimate_seconds(cfg) -> tuple[float, str]:
     """(the search's seconds, where), an estimate for the first output line (resolved cfg). The
     rollouts of an iteration run at once, so its steps follow one another: iterations x
     optimisers x steps, each native step a round per lanes x cores rollouts."""
-    import math
-
     from . import auto
 
     sim = cfg.sim
     steps = cfg.search.iterations * max(1, len(cfg.search.optimizers)) * sim.num_steps
     if sim.executor == "native":
-        lanes, cores = auto.native_lanes(sim.precision), auto.host_cores()
-        rounds = math.ceil(math.ceil(auto.rollouts_per_iteration(cfg) / max(lanes, 1)) / cores)
+        _, _, rounds = auto.native_rounds(cfg, sim.precision)
+        lanes = auto.native_lanes(sim.precision)
         return (steps * rounds * NATIVE_ROUND_US.get((sim.precision, lanes), 1.5) * 1e-6,
-                f"on this host's {cores} cores")
+                f"on this host's {auto.host_cores()} cores")
     if sim.executor == "kernel" and auto.platform() in auto.GPU_PLATFORMS:
         return (max(steps * KERNEL_STEP_US * 1e-6, cfg.arm_steps() / KERNEL_ARM_STEPS_PER_S),
                 "on an H100")
