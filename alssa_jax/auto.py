@@ -42,6 +42,9 @@ rollouts_per_iteration(cfg) -> int     the rollouts one search iteration evaluat
 native_rounds(cfg, precision)          (rollouts, one round's size, rounds a native step takes)
 native_fits_one_round(cfg, precision)  (rollouts, one round of the host's lanes x cores, fits)
 evaluation_config(cfg) -> Config       the resolved config of the float64 final evaluation
+host_only(cfg) -> str | None           why the run needs no accelerator backend (alssa-tune
+                                       then starts only JAX's CPU one), or None
+accelerator_plugins() -> tuple[str]    the PJRT plugins JAX would start (e.g. xla_cuda12)
 platform() -> str                      jax.default_backend() (the query tests monkeypatch)
 """
 
@@ -143,6 +146,74 @@ def native_fits_one_round(cfg: Config, precision: str) -> tuple[int, int, bool]:
     return rollouts, round_size, round_size > 0 and rounds == 1
 
 
+def accelerator_plugins() -> tuple[str, ...]:
+    """The PJRT plugin modules JAX would load beside its CPU backend when it starts (the
+    `jax_plugins` namespace modules and entry points, e.g. "xla_cuda12"), found without starting
+    any backend; () on a CPU-only install."""
+    import pkgutil
+    from importlib.metadata import entry_points
+
+    names = set()
+    try:
+        import jax_plugins
+        names.update(name for _, name, _ in pkgutil.iter_modules(jax_plugins.__path__))
+    except ImportError:
+        pass
+    try:
+        names.update(ep.value.rsplit(".", 1)[-1] for ep in entry_points(group="jax_plugins"))
+    except Exception:  # pragma: no cover - a broken distribution's metadata
+        pass
+    return tuple(sorted(names))
+
+
+def _backends_started() -> bool:
+    """Whether JAX has started its backends in this process (True where it cannot tell)."""
+    try:
+        from jax._src import xla_bridge
+
+        return bool(xla_bridge._backends)
+    except Exception:  # pragma: no cover - private API moved
+        return True
+
+
+def host_only(cfg: Config) -> str | None:
+    """Why this run needs none of JAX's accelerator backends (alssa-tune then starts only the
+    CPU one: jax_platforms = "cpu"), or None.
+
+    A search in native C runs every program of the run on the host CPU (Engine.device), the
+    float64 evaluation included: sim.executor = "native", or "auto" where the search's rollouts
+    an iteration fit one round of compiled C here (what `resolve` picks on a GPU host). Starting
+    CUDA would only cost time (the driver, the client, its memory pool). None where an
+    accelerator plugin is not installed (nothing to skip), JAX_PLATFORMS / jax_platforms is set
+    (the user chose), JAX's backends have started, search.devices != 1, the search refines by
+    gradient, a compile-only build is on, or ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1."""
+    import jax
+
+    from ._platform import building_for_active
+
+    sim = cfg.sim
+    if (jax.config.jax_platforms or os.environ.get("JAX_PLATFORMS")
+            or os.environ.get("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE") == "1"
+            or cfg.search.devices != 1 or cfg.search.refine_steps > 0
+            or sim.backend not in (AUTO, "chain") or sim.executor not in (AUTO, "native")
+            or building_for_active()):
+        return None
+    plugins = accelerator_plugins()
+    if not plugins or _backends_started():
+        return None
+    why = "sim.executor = native"
+    if sim.executor == AUTO:
+        precision = sim.precision if sim.precision != AUTO else "float32"
+        rollouts, round_size, fits = native_fits_one_round(cfg, precision)
+        if not fits or not _c_toolchain_works():
+            return None
+        why = (f"{rollouts} rollouts an iteration fit one round of compiled C on this host's "
+               f"{host_cores()} cores x {round_size // host_cores()} lanes")
+    return (f"{why}: every program runs on the host CPU, so JAX's accelerator plugins "
+            f"({', '.join(plugins)}) are not started (JAX_PLATFORMS=cuda,cpu starts them; "
+            f"sim.executor = \"kernel\" searches on the GPU)")
+
+
 def resolve(cfg: Config) -> tuple[Config, Resolution]:
     """cfg with sim.backend / executor / precision "auto" replaced by this host's fastest
     validated choice (explicit values kept), and the Resolution saying what and why."""
@@ -224,4 +295,4 @@ def evaluation_config(cfg: Config) -> Config:
 
 __all__ = ["Resolution", "resolve", "evaluation_config", "platform", "GPU_PLATFORMS",
            "rollouts_per_iteration", "native_rounds", "native_fits_one_round", "native_lanes",
-           "host_cores"]
+           "host_cores", "accelerator_plugins", "host_only"]

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
+import dataclasses
 import ctypes
 import errno
 import json
@@ -202,6 +203,18 @@ class _RunState:
         os._exit(code)
 
 
+def _start_host_only(cfg) -> str | None:
+    """auto.host_only's reason, JAX restricted to its CPU backend for the run; None: unchanged."""
+    from . import auto
+
+    why = auto.host_only(cfg)
+    if why:
+        import jax
+
+        jax.config.update("jax_platforms", "cpu")
+    return why
+
+
 def _device_problem(cfg) -> str | None:
     """search.devices against the visible devices (imports JAX)."""
     if cfg.search.devices <= 1:
@@ -325,6 +338,7 @@ def _main(args, state: _RunState) -> int:
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:
         return _fail(str(exc))
+    host_only = _start_host_only(cfg)      # before anything starts JAX's backends
     problem = _device_problem(cfg)
     if problem:
         return _fail(problem)
@@ -343,6 +357,8 @@ def _main(args, state: _RunState) -> int:
     if state.stop.is_set():
         return _interrupted(state)
     cfg, resolution = resolve(cfg)         # sim.* = "auto" -> this host's fastest validated path
+    if host_only:
+        resolution = dataclasses.replace(resolution, reason=f"{host_only}; {resolution.reason}")
     print(_estimate_line(cfg, args.config), flush=True)
     print(f"alssa-tune: {resolution.line()}", flush=True)
 

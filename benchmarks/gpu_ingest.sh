@@ -2,7 +2,7 @@
 # After `run(command="bash benchmarks/gpu_session.sh", ...)`: bash benchmarks/gpu_ingest.sh FILES_AT
 # Unpacks gpu_session.tgz, copies the JSON records into benchmarks/results/, each CLI run's tables,
 # result, config, history and figures into benchmarks/results/<run>/ (paper-gpu = the cold run,
-# paper-gpu-2 = the second run, paper-gpu-hostonly = it without CUDA, paper-gpu-kernel(-2) = the
+# paper-gpu-2 = the second run, paper-gpu-cuda = it with CUDA started, paper-gpu-kernel(-2) = the
 # same on the kernel, paper-gpu-lanes8, robust-gpu), the log into benchmarks/results/gpu-session.log,
 # and prints the log. APPEND=1 (after a second call with STAGES=...) appends the log instead.
 set -eu
@@ -10,7 +10,7 @@ cd "$(dirname "$0")/.."
 tmp=$(mktemp -d)
 tar xzf "$1/gpu_session.tgz" -C "$tmp"
 cp "$tmp"/benchmarks/results/*-gpu.json "$tmp"/benchmarks/results/*-gpu.png benchmarks/results/ 2>/dev/null || true
-for pair in paper-gpu-1:paper-gpu paper-gpu-2:paper-gpu-2 paper-gpu-hostonly:paper-gpu-hostonly \
+for pair in paper-gpu-1:paper-gpu paper-gpu-2:paper-gpu-2 paper-gpu-cuda:paper-gpu-cuda \
     paper-gpu-kernel-1:paper-gpu-kernel \
     paper-gpu-kernel-2:paper-gpu-kernel-2 paper-gpu-lanes8:paper-gpu-lanes8 robust-gpu:robust-gpu; do
   src=${pair%%:*}; dst=${pair##*:}

@@ -9,7 +9,7 @@
 set -u
 START=$(date +%s)
 SAVE=${OUT:-/tmp/out}; unset OUT
-save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu-1 runs/paper-gpu-2 runs/paper-gpu-hostonly runs/paper-gpu-kernel-1 runs/paper-gpu-kernel-2 runs/paper-gpu-lanes8 runs/robust-gpu runs_gpu.log 2>/dev/null; }
+save() { tar czf "$SAVE/gpu_session.tgz" benchmarks/results runs/paper-gpu-1 runs/paper-gpu-2 runs/paper-gpu-cuda runs/paper-gpu-kernel-1 runs/paper-gpu-kernel-2 runs/paper-gpu-lanes8 runs/robust-gpu runs_gpu.log 2>/dev/null; }
 BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
@@ -81,12 +81,12 @@ for run in 1 2; do
   echo "paper.toml run $run: process wall $(wall $t0) s" | tee -a runs_gpu.log
   save
 done
-# the same second run with JAX's GPU backend never started (JAX_PLATFORMS=cpu: what a native search
-# on this host could save by not starting CUDA)
+# the same second run with JAX's GPU backend started (JAX_PLATFORMS=cuda,cpu: what alssa-tune did
+# before it left CUDA unstarted for a run whose every program is C on the host: auto.host_only)
 t0=$(date +%s.%N)
-JAX_PLATFORMS=cpu timeout $(left 190) python3 -m alssa_jax.cli --config configs/paper.toml \
-  --out runs/paper-gpu-hostonly --force --quiet 2>&1 | tail -3 | tee -a runs_gpu.log
-echo "paper.toml JAX_PLATFORMS=cpu: process wall $(wall $t0) s" | tee -a runs_gpu.log
+JAX_PLATFORMS=cuda,cpu timeout $(left 190) python3 -m alssa_jax.cli --config configs/paper.toml \
+  --out runs/paper-gpu-cuda --force --quiet 2>&1 | tail -3 | tee -a runs_gpu.log
+echo "paper.toml JAX_PLATFORMS=cuda,cpu: process wall $(wall $t0) s" | tee -a runs_gpu.log
 save
 fi
 # 1k. issue 13: the same protocol with the search on the GPU (sim.executor = kernel), cold and a

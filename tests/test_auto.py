@@ -2,6 +2,9 @@
 the final evaluation in float64, the choice printed and written to result.json."""
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -273,3 +276,83 @@ def test_building_for_gpu_traces_the_gpu_program_on_this_host(host):
     with pytest.raises(ValueError, match="building_for: allowed cpu or gpu, got 'tpu'"):
         with building_for("tpu"):
             pass
+
+
+def test_a_run_whose_programs_all_run_on_the_host_needs_no_accelerator_backend(host, monkeypatch):
+    """host_only: a native search (explicit, or auto fitting one round of C: the GPU host's
+    choice) with an accelerator plugin installed and JAX's backends not started yet needs only
+    the CPU backend; anything that may use the accelerator, or a user's own JAX_PLATFORMS, keeps
+    JAX's default."""
+    host("gpu", cores=16, lanes=16)
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    monkeypatch.delenv("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE", raising=False)
+    if jax.config.jax_platforms:
+        pytest.skip(f"this process's JAX was started with jax_platforms = {jax.config.jax_platforms}")
+    monkeypatch.setattr(auto, "accelerator_plugins", lambda: ("xla_cuda12",))
+    monkeypatch.setattr(auto, "_backends_started", lambda: False)
+    monkeypatch.setattr(auto, "_c_toolchain_works", lambda: True)
+    why = auto.host_only(Config())
+    assert "30 rollouts an iteration fit one round of compiled C on this host's 16 cores x 16 lanes" in why
+    assert "(xla_cuda12) are not started" in why
+    assert "sim.executor = native" in auto.host_only(Config(sim=SimConfig(executor="native"),
+                                                           search=SearchConfig(population=4096)))
+    for uses_the_gpu in (Config(sim=SimConfig(executor="kernel")), Config(sim=SimConfig(executor="scan")),
+                         Config(sim=SimConfig(backend="mjx")),
+                         Config(scenarios=ScenariosConfig(count=64)),      # more than a round: the kernel
+                         Config(search=SearchConfig(refine_steps=5)),      # the differentiable scan
+                         Config(search=SearchConfig(devices=0))):          # a mesh over the devices
+        assert auto.host_only(uses_the_gpu) is None, uses_the_gpu
+    monkeypatch.setattr(auto, "_c_toolchain_works", lambda: False)
+    assert auto.host_only(Config()) is None
+    monkeypatch.setattr(auto, "_c_toolchain_works", lambda: True)
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda,cpu")                        # the user chose
+    assert auto.host_only(Config()) is None
+    monkeypatch.delenv("JAX_PLATFORMS")
+    monkeypatch.setenv("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE", "1")
+    assert auto.host_only(Config()) is None
+    monkeypatch.delenv("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE")
+    monkeypatch.setattr(auto, "_backends_started", lambda: True)           # too late to choose
+    assert auto.host_only(Config()) is None
+    monkeypatch.setattr(auto, "_backends_started", lambda: False)
+    monkeypatch.setattr(auto, "accelerator_plugins", lambda: ())           # a CPU-only install
+    assert auto.host_only(Config()) is None
+
+
+# A PJRT plugin as JAX discovers one (a `jax_plugins` namespace module): starting its backend
+# writes a mark, then fails, as CUDA would without a device.
+_FAKE_PLUGIN = """
+import os
+
+def initialize():
+    from jax._src import xla_bridge
+
+    def start():
+        open(os.environ["ALSSA_TEST_ACCEL_MARK"], "w").write("started")
+        raise RuntimeError("no device")
+
+    xla_bridge.register_backend_factory("alssa_test_accel", start, priority=500)
+"""
+
+
+def test_alssa_tune_does_not_start_an_accelerator_backend_that_its_run_will_not_use(tmp_path):
+    """With an accelerator plugin installed, alssa-tune's native smoke run never starts its
+    backend (JAX alone does: the control) and says why; the files are written as usual."""
+    plugin = tmp_path / "plugins" / "jax_plugins" / "alssa_test_accel"
+    plugin.mkdir(parents=True)
+    (plugin / "__init__.py").write_text(_FAKE_PLUGIN)
+    root = Path(__file__).resolve().parents[1]
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_PLATFORMS", "ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE")}
+    env.update(PYTHONPATH=os.pathsep.join([str(tmp_path / "plugins"), str(root)]))
+    control = dict(env, ALSSA_TEST_ACCEL_MARK=str(tmp_path / "control-mark"))
+    subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=control, cwd=tmp_path,
+                   capture_output=True, timeout=120, check=True)
+    assert (tmp_path / "control-mark").read_text() == "started"      # the plugin is live
+    run = subprocess.run([sys.executable, "-m", "alssa_jax.cli", "--config", str(SMOKE), "--out",
+                          str(tmp_path / "out"), "--quiet"], cwd=tmp_path, capture_output=True, text=True,
+                         timeout=300, env=dict(env, ALSSA_TEST_ACCEL_MARK=str(tmp_path / "mark")))
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert not (tmp_path / "mark").exists()
+    assert "JAX's accelerator plugins (alssa_test_accel) are not started" in run.stdout
+    result = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert result["resolved"]["executor"] == "native" and result["platform"] == "cpu"
+    assert "are not started" in result["resolved"]["reason"]
