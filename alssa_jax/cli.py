@@ -215,6 +215,50 @@ def _start_host_only(cfg) -> str | None:
     return why
 
 
+def _one_line(text: str, limit: int = 400) -> str:
+    """text on one line (whitespace runs as one space), at most `limit` characters."""
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def _start_backends() -> str | None:
+    """Start JAX's backends now (they start once a process), and say what went wrong as lines,
+    not JAX's log: a plugin that failed to start (jax[cuda12] without a GPU or driver) is one
+    warning; no backend at all (JAX_PLATFORMS naming a platform this host has not) is the error
+    returned (None: started)."""
+    import logging
+
+    import jax
+
+    class Keep(logging.Handler):
+        def __init__(self):
+            super().__init__(logging.WARNING)
+            self.lines: list[str] = []
+
+        def emit(self, record):
+            why = record.exc_info[1] if record.exc_info else None
+            self.lines.append(_one_line(record.getMessage() + (f": {why}" if why else "")))
+
+    logger = logging.getLogger("jax._src.xla_bridge")
+    kept, propagate = Keep(), logger.propagate
+    logger.addHandler(kept)
+    logger.propagate = False
+    try:
+        jax.devices()
+    except Exception as exc:              # RuntimeError, or JAX's own assertion after a failed plugin
+        said = "; ".join([str(exc)] if str(exc).strip() else kept.lines) or type(exc).__name__
+        platforms = jax.config.jax_platforms or os.environ.get("JAX_PLATFORMS", "")
+        return (f"JAX_PLATFORMS = {platforms!r}: JAX could not start it ({_one_line(said)}); allowed: "
+                f"a platform this host has (cpu, cuda, rocm, tpu), or unset to let JAX choose")
+    finally:
+        logger.removeHandler(kept)
+        logger.propagate = propagate
+    for line in dict.fromkeys(kept.lines):
+        print(f"alssa-tune: warning: {line}; JAX runs on {jax.default_backend()} "
+              f"(JAX_PLATFORMS=cpu skips the plugin)", file=sys.stderr)
+    return None
+
+
 def _device_problem(cfg) -> str | None:
     """search.devices against the visible devices (imports JAX)."""
     if cfg.search.devices <= 1:
@@ -339,7 +383,7 @@ def _main(args, state: _RunState) -> int:
     except ConfigError as exc:
         return _fail(str(exc))
     host_only = _start_host_only(cfg)      # before anything starts JAX's backends
-    problem = _device_problem(cfg)
+    problem = _start_backends() or _device_problem(cfg)
     if problem:
         return _fail(problem)
     out = Path(args.out) if args.out else Path("runs") / f"{Path(args.config).stem}-{time.strftime('%Y%m%d-%H%M%S')}"

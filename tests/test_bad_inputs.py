@@ -3,8 +3,11 @@ Python API's argument checks, the config checked on construction, and the meanin
 cases decided one way or the other."""
 
 import dataclasses
+import importlib.util
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -185,3 +188,47 @@ def test_tables_name_the_actual_steady_window():
     text = tables_markdown({"alssa_rbftsm": m}, "alssa_rbftsm", 10.0, {"alpha": 1.0},
                            steady_state_start=0.8)
     assert "t >= 8 s (the last 20% of the horizon)" in text and "second half" not in text
+
+
+def _alssa_tune_process(args, tmp_path, **env):
+    return subprocess.run([sys.executable, "-m", "alssa_jax.cli", *args], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300, env=dict(os.environ, PYTHONPATH=str(ROOT), **env))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("libtpu") is not None, reason="this host has libtpu")
+def test_a_jax_platform_that_cannot_start_is_one_line_and_leaves_nothing(tmp_path):
+    """JAX_PLATFORMS naming a platform this host has not: one line naming it, exit 2, no
+    traceback, no output folder or partial folder left (JAX raised from deep inside before)."""
+    run = _alssa_tune_process(["--config", str(SMOKE), "--out", str(tmp_path / "out")], tmp_path,
+                              JAX_PLATFORMS="tpu")
+    assert run.returncode == 2, run.stderr[-2000:]
+    assert "Traceback" not in run.stderr
+    assert "alssa-tune: error: JAX_PLATFORMS = 'tpu': JAX could not start it (" in run.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_accelerator_plugin_that_fails_to_start_is_one_warning_not_a_traceback(tmp_path):
+    """A PJRT plugin whose start fails (jax[cuda12] on a host without a GPU or driver): JAX logs a
+    traceback (the control); alssa-tune's start of the backends says it in one warning line and
+    runs on the CPU."""
+    plugin = tmp_path / "jax_plugins" / "alssa_test_broken"
+    plugin.mkdir(parents=True)
+    (plugin / "__init__.py").write_text("def initialize():\n    raise RuntimeError('no driver here')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(ROOT)]))
+    env.pop("JAX_PLATFORMS", None)
+    control = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], env=env, cwd=tmp_path,
+                             capture_output=True, text=True, timeout=120)
+    assert "Traceback" in control.stderr and "no driver here" in control.stderr
+    (tmp_path / "file").write_text("mine")
+    # the scan executor: the run needs JAX's default platforms (auto.host_only would start only
+    # the CPU); an --out below a regular file then stops it after the backends started
+    ours = subprocess.run([sys.executable, "-m", "alssa_jax.cli", "--config", str(SMOKE), "--set",
+                           "sim.executor=scan", "--out", str(tmp_path / "file" / "out")], env=env,
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert ours.returncode == 2, ours.stderr[-2000:]
+    assert "Traceback" not in ours.stderr
+    assert ours.stderr.splitlines() == [
+        "alssa-tune: warning: Jax plugin configuration error: Exception when calling "
+        "jax_plugins.alssa_test_broken.initialize(): no driver here; JAX runs on cpu "
+        "(JAX_PLATFORMS=cpu skips the plugin)",
+        next(line for line in ours.stderr.splitlines() if line.startswith("alssa-tune: error: --out"))]
