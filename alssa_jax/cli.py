@@ -25,8 +25,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import dataclasses
 import ctypes
+import dataclasses
 import errno
 import json
 import math
