@@ -142,15 +142,15 @@ for b in 30 960; do
     --backends chain --executors kernel,native --precisions float32,float64 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 done
-# on an AVX-512 host: the native C's round at 8 float32 lanes (libmvec's AVX2 variant) against the
-# default 16, at the paper's 30 rollouts (four groups over four cores, or two over two) and 120
-if grep -qw avx512f /proc/cpuinfo; then
-  for lanes in 16 8; do
-    ALSSA_JAX_NATIVE_LANES=$lanes timeout $(left 525) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,120 \
-      --precision float32 --backends chain --executors native --tag native-lanes$lanes 2>&1 | grep "^| chain" | tee -a runs_gpu.log
-    save
-  done
-fi
+# the native C's round at narrower float32 lanes than the register's (libmvec's variant of each
+# width; 0 = scalar C) at the paper's 30 rollouts and 120: on an AVX-512 host 16 lanes put the 30 in
+# two groups over two cores, 8 in four over four, 4 in eight over eight; which round is shortest there
+lanes_list="8 4 0"; grep -qw avx512f /proc/cpuinfo && lanes_list="16 8 4 0"
+for lanes in $lanes_list; do
+  ALSSA_JAX_NATIVE_LANES=$lanes timeout $(left 525) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,120 \
+    --precision float32 --backends chain --executors native --tag native-lanes$lanes 2>&1 | grep "^| chain" | tee -a runs_gpu.log
+  save
+done
 fi
 # 5. issues 12/13: K = 1 vs K = 32 independent seeds in one batch (20 iterations: the ratio is the point)
 if want 5; then
