@@ -53,11 +53,11 @@ STOP_GRACE_S = 0.6                # after the first signal, how long the run may
 CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5}
 # Native C: the microseconds of one round (every vector call of a step, one a core), by (precision,
 # lanes), the model auto.py's GPU-host choice uses. The paper's search (5e6 steps of 30 rollouts):
-# 8 float32 lanes 11.5 s in two rounds on the 2-core AMD EPYC (paper-cpu-auto/), 16 lanes 7.3 s in
+# 8 float32 lanes 11.2 s in two rounds on the 2-core AMD EPYC (paper-cpu-auto/), 16 lanes 7.3 s in
 # one on the 2-core Intel Xeon (AVX-512; float64 8 lanes 14.8 s in two), float64 4 lanes 26.1 s in
 # four on the EPYC (measured once, no record); at 4 float32 / 2 float64 lanes and scalar
 # (ALSSA_JAX_NATIVE_LANES) 1.2-1.5 us (rollouts-native-lanes*-cpu.json and one float64 run, EPYC).
-NATIVE_ROUND_US = {("float32", 16): 1.46, ("float64", 8): 1.48, ("float32", 8): 1.15,
+NATIVE_ROUND_US = {("float32", 16): 1.46, ("float64", 8): 1.48, ("float32", 8): 1.12,
                    ("float64", 4): 1.3, ("float32", 4): 1.25, ("float64", 2): 1.34,
                    ("float32", 0): 1.2, ("float64", 0): 1.49}
 # The one-kernel rollout on one H100 (../shared/gpu-records/2026-12-15-h100, float32): a step is

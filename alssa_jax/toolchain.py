@@ -29,8 +29,8 @@ from .config import ConfigError
 # -O2 and the host's vector units; no -ffast-math (NaN/Inf honoured); FMA contraction on, as XLA's
 # CPU code contracts too: against the scan rollout, float32 J agreed to a median 0 and at most 1.8e-7
 # relative with it (3.7e-7 and 7e-8 without), float64 to 3.5e-16 either way (16 gain sets, 2 s, the
-# paper's plant), and a float32 step ran 5-6 % faster (2-core AMD EPYC, 2026-12-18; record
-# second-run-fma-ab-cpu.json for whole runs). -O2, not -O3: the lanes are explicit vector types, so
+# paper's plant), and a float32 step ran 5-6 % faster (2-core AMD EPYC, 2026-12-18, measured once;
+# whole runs side by side: second-run-fma-ab-cpu.json). -O2, not -O3: the lanes are explicit vector types, so
 # -O3's extra loop vectorising and unrolling buys nothing; on the 2-core AMD EPYC (gcc 12) the
 # paper's float32 search C built in 2.8 s against 3.9 s and ran 21.1 against 21.8 ms a call (30
 # rollouts, 10 s), float64 and the scalar trajectories equal, outputs bit-identical.

@@ -209,7 +209,7 @@ def test_ctrl_c_while_importing_exits_130_without_a_traceback(tmp_path):
 
 
 @pytest.mark.parametrize("cores, lanes32, paper32, paper64", [
-    (2, 8, 2 * 1.15, 4 * 1.3),        # the AMD EPYC: 30 rollouts in 2 rounds (float32), 4 (float64)
+    (2, 8, 2 * 1.12, 4 * 1.3),        # the AMD EPYC: 30 rollouts in 2 rounds (float32), 4 (float64)
     (2, 16, 1 * 1.46, 2 * 1.48),      # the Intel Xeon, AVX-512
     (16, 16, 1.46, 1.48),             # a GPU host's 16 cores: one round
     (2, 0, 15 * 1.2, 15 * 1.49)])     # no SIMD: 15 rollouts a core
