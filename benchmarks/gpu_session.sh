@@ -137,8 +137,10 @@ fi
 #    rollout and the native C rollout on the same cores, J checked against the numpy loop, batch 30
 #    (the protocol's) and 960
 if want 4; then
+# (batch 30 over 5 s and 5 timed runs a method: the native C's calls of a few ms at 1 s are noisy)
 for b in 30 960; do
-  timeout $(left $(( b == 30 ? 520 : 530 ))) python3 benchmarks/peers.py --horizon 1.0 --batch $b --methods c,jax \
+  if [ $b = 30 ]; then hz=(--horizon 5.0 --repeats 5); else hz=(--horizon 1.0); fi
+  timeout $(left $(( b == 30 ? 520 : 530 ))) python3 benchmarks/peers.py "${hz[@]}" --batch $b --methods c,jax \
     --backends chain --executors kernel,native --precisions float32,float64 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 done
