@@ -59,11 +59,18 @@ print(f'native engine check (two C builds): {time.perf_counter() - t0:.2f} s')
 tail -3 runs/native-check.log | tee -a runs_gpu.log
 grep -q "^native engine on: cpu" runs/native-check.log || { export ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1; echo "ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1 from here" | tee -a runs_gpu.log; }
 # what starting JAX's GPU backend costs a process (a native search on the host does not need it):
-# import + jax.devices(), with the GPU and with JAX_PLATFORMS=cpu, three times each
+# import + jax.devices(), with the GPU, with JAX_PLATFORMS=cpu (what alssa-tune's host-only runs do:
+# the CUDA plugin is still imported and its libraries loaded, only its client is not made), and
+# with the plugins not even discovered (JAX's private _plugins_registered: what skipping them could
+# add), three times each
 for i in 1 2 3; do
-  for plat in default cpu; do
+  for plat in default cpu cpu-noplugins; do
     t0=$(date +%s.%N)
     if [ $plat = cpu ]; then JAX_PLATFORMS=cpu timeout 60 python3 -c "import jax; jax.devices()" 2>/dev/null
+    elif [ $plat = cpu-noplugins ]; then JAX_PLATFORMS=cpu timeout 60 python3 -c "import jax
+from jax._src import xla_bridge as xb
+xb._plugins_registered = True
+jax.devices()" 2>/dev/null
     else timeout 60 python3 -c "import jax; jax.devices()" 2>/dev/null; fi
     echo "jax start ($plat backends) $i: $(wall $t0) s" | tee -a runs_gpu.log
   done
