@@ -133,6 +133,12 @@ def trace_platform() -> str:
     return jax.default_backend()
 
 
+def native_on_default_device() -> bool:
+    """ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1: native programs stay on JAX's default device (GPU
+    programs calling the C through a Python callback), as before Engine.placement."""
+    return os.environ.get("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE") == "1"
+
+
 def building_for_active() -> bool:
     """Whether this thread is inside `building_for` (a named platform, not JAX's)."""
     return _BUILDING_FOR.get() is not None

@@ -146,6 +146,36 @@ def native_fits_one_round(cfg: Config, precision: str) -> tuple[int, int, bool]:
     return rollouts, round_size, round_size > 0 and rounds == 1
 
 
+def _search_precision(sim, backend: str) -> str:
+    """The search's precision: sim.precision, or for "auto" float32 on the chain backend (every
+    executor of it is validated there), float64 otherwise."""
+    if sim.precision != AUTO:
+        return sim.precision
+    return "float32" if backend == "chain" else "float64"
+
+
+def _native_on_gpu_host(cfg: Config, precision: str) -> tuple[bool, str]:
+    """(whether auto searches in native C on a GPU host, why): native where the search's
+    rollouts an iteration fit one round of compiled C here and a C compiler builds it, the why
+    then saying so; else the kernel, the why a parenthesised note ("" in a compile-only build,
+    which builds the GPU's program, not this host's)."""
+    from ._platform import building_for_active
+
+    rollouts, round_size, fits = native_fits_one_round(cfg, precision)
+    if building_for_active():
+        return False, ""
+    if round_size == 0:
+        return False, " (no vector lanes here for the native path)"
+    if not fits:
+        return False, (f" ({rollouts} rollouts an iteration, more than one round of compiled C on "
+                       f"this host's cores holds: {round_size})")
+    if not _c_toolchain_works():
+        return False, " (no C compiler here that builds the native path)"
+    cores = host_cores()
+    return True, (f"{rollouts} rollouts an iteration fit one round of compiled C on this host's "
+                  f"{cores} cores x {round_size // cores} lanes")
+
+
 def accelerator_plugins() -> tuple[str, ...]:
     """The PJRT plugin modules JAX would load beside its CPU backend when it starts (the
     `jax_plugins` namespace modules and entry points, e.g. "xla_cuda12"), found without starting
@@ -189,11 +219,10 @@ def host_only(cfg: Config) -> str | None:
     gradient, a compile-only build is on, or ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1."""
     import jax
 
-    from ._platform import building_for_active
+    from ._platform import building_for_active, native_on_default_device
 
     sim = cfg.sim
-    if (jax.config.jax_platforms or os.environ.get("JAX_PLATFORMS")
-            or os.environ.get("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE") == "1"
+    if (jax.config.jax_platforms or os.environ.get("JAX_PLATFORMS") or native_on_default_device()
             or cfg.search.devices != 1 or cfg.search.refine_steps > 0
             or sim.backend not in (AUTO, "chain") or sim.executor not in (AUTO, "native")
             or building_for_active()):
@@ -203,12 +232,9 @@ def host_only(cfg: Config) -> str | None:
         return None
     why = "sim.executor = native"
     if sim.executor == AUTO:
-        precision = sim.precision if sim.precision != AUTO else "float32"
-        rollouts, round_size, fits = native_fits_one_round(cfg, precision)
-        if not fits or not _c_toolchain_works():
+        native, why = _native_on_gpu_host(cfg, _search_precision(sim, "chain"))
+        if not native:
             return None
-        why = (f"{rollouts} rollouts an iteration fit one round of compiled C on this host's "
-               f"{host_cores()} cores x {round_size // host_cores()} lanes")
     return (f"{why}: every program runs on the host CPU, so JAX's accelerator plugins "
             f"({', '.join(plugins)}) are not started (JAX_PLATFORMS=cuda,cpu starts them; "
             f"sim.executor = \"kernel\" searches on the GPU)")
@@ -224,8 +250,6 @@ def resolve(cfg: Config) -> tuple[Config, Resolution]:
     on_gpu = platform() in GPU_PLATFORMS
     why = []
     backend = sim.backend if sim.backend != AUTO else "chain"
-    search_precision = sim.precision if sim.precision != AUTO else (
-        "float32" if backend == "chain" else "float64")
     executor = sim.executor
     if executor == AUTO:
         if cfg.search.refine_steps > 0:
@@ -235,40 +259,20 @@ def resolve(cfg: Config) -> tuple[Config, Resolution]:
             executor = "scan"
             why.append(f"backend {backend} runs only on the scan executor")
         elif on_gpu:
-            from ._platform import building_for_active
-
-            rollouts, round_size, fits = native_fits_one_round(cfg, search_precision)
-            executor, note = "kernel", ""
-            if building_for_active():        # a compile-only build: the GPU's program, not this host's
-                pass
-            elif round_size == 0:
-                note = " (no vector lanes here for the native path)"
-            elif not fits:
-                note = (f" ({rollouts} rollouts an iteration, more than one round of compiled C on "
-                        f"this host's cores holds: {round_size})")
-            elif not _c_toolchain_works():
-                note = " (no C compiler here that builds the native path)"
-            else:
-                executor = "native"
-                why.append(f"GPU host, {rollouts} rollouts an iteration fit one round of compiled "
-                           f"C on this host's {host_cores()} cores x {round_size // host_cores()} "
-                           f"lanes: estimated faster than the latency-bound kernel at this batch "
-                           f"(sim.executor = \"kernel\" for the GPU)")
-            if executor == "kernel":
-                why.append("GPU: the one-kernel rollout" + note)
+            native, said = _native_on_gpu_host(cfg, _search_precision(sim, backend))
+            executor = "native" if native else "kernel"
+            why.append(f"GPU host, {said}: estimated faster than the latency-bound kernel at this "
+                       f"batch (sim.executor = \"kernel\" for the GPU)" if native
+                       else "GPU: the one-kernel rollout" + said)
         else:
             cc = _c_compiler()
             executor = "native" if cc else "scan"
             why.append(f"CPU with a C compiler ({cc}): compiled C rollout" if cc
                        else "CPU without a C compiler (cc, gcc, clang, $CC): lax.scan rollout")
-    precision = sim.precision
-    if precision == AUTO:
-        if backend == "chain":
-            precision = "float32"
-            why.append("float32 search, float64 final evaluation")
-        else:
-            precision = "float64"
-            why.append(f"{backend} is validated in float64")
+    precision = _search_precision(sim, backend)
+    if sim.precision == AUTO:
+        why.append("float32 search, float64 final evaluation" if precision == "float32"
+                   else f"{backend} is validated in float64")
     explicit = [f"{k} = {v}" for k, v in zip(("backend", "executor", "precision"), wanted) if v != AUTO]
     if explicit:
         why.append("explicit " + ", ".join(explicit))

@@ -37,7 +37,7 @@ import numpy as np
 from .closed_loop import (MetricSums, accumulate, finish, rollout_metrics,  # noqa: F401
                           rollout_trajectory, zero_sums)
 from . import auto
-from ._platform import building_for_active, trace_platform
+from ._platform import building_for_active, native_on_default_device, trace_platform
 from .arguments import batch_gains, check_scenario_type, single_gains
 from .cache import enable_compilation_cache
 from .config import Config, load_config, to_toml
@@ -118,8 +118,8 @@ class Engine:
         (`sharding.use_devices`), inside `building_for` (compile-only builds), or with
         ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1."""
         if (not getattr(self.executor, "RUNS_ON_HOST_CPU", False) or current_mesh() is not None
-                or os.environ.get("ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE") == "1"
-                or building_for_active() or jax.default_backend() == "cpu"):
+                or native_on_default_device() or building_for_active()
+                or jax.default_backend() == "cpu"):
             return None
         return jax.devices("cpu")[0]
 
