@@ -152,6 +152,25 @@ def building_for(platform: str):
         raise ValueError(f"building_for: allowed cpu or gpu, got {platform!r}")
     token = _BUILDING_FOR.set(platform)
     try:
-        yield
+        with _abstract_gpu() if platform == "gpu" else contextlib.nullcontext():
+            yield
     finally:
         _BUILDING_FOR.reset(token)
+
+
+# the GPU that compile-only builds target: Pallas' Triton lowering reads the architecture from it
+BUILD_GPU_KIND = "NVIDIA H100"
+
+
+def _abstract_gpu():
+    """From JAX 0.11, Pallas' Triton lowering asks the default device for its architecture and
+    fails on a CPU host unless an abstract mesh names a GPU; earlier JAX takes it from the
+    lowering's target and has no abstract device (then: nothing to do)."""
+    import jax
+
+    abstract_device = getattr(jax.sharding, "AbstractDevice", None)
+    if abstract_device is None or jax.default_backend() == "gpu":
+        return contextlib.nullcontext()
+    mesh = jax.sharding.AbstractMesh((), (), abstract_device=abstract_device(
+        device_kind=BUILD_GPU_KIND, num_cores=None, platform="gpu"))
+    return jax.sharding.use_abstract_mesh(mesh)

@@ -98,7 +98,8 @@ static XLA_FFI_Error *fail(XLA_FFI_CallFrame *cf, const char *message) {
 
 /* 1: answered (the metadata query, or a stage other than execute); 0: execute the call */
 static int answered(XLA_FFI_CallFrame *cf) {
-  XLA_FFI_Extension_Base *ext = cf->extension_start;
+  /* XLA_FFI_Extension_Base in jaxlib 0.10, XLA_FFI_InternalExtension in 0.11: same fields */
+  __typeof__(cf->extension_start) ext = cf->extension_start;
   if (ext && ext->type == XLA_FFI_Extension_Metadata) {
     XLA_FFI_Metadata *m = ((XLA_FFI_Metadata_Extension *)ext)->metadata;
     m->api_version.struct_size = XLA_FFI_Api_Version_STRUCT_SIZE;

@@ -764,10 +764,19 @@ def _call(em, eqn, ins):
     return em.jaxpr(sub, [], ins)
 
 
+def _scan_split(params):
+    """(number of consts, number of carries) of a scan equation: JAX before 0.11 names them
+    (``num_consts``, ``num_carry``); 0.11 holds the three groups in the ``ft_in`` flat tree."""
+    if "num_consts" in params:
+        return int(params["num_consts"]), int(params["num_carry"])
+    consts, carry, _ = params["ft_in"].unpack()
+    return len(consts), len(carry)
+
+
 def _scan(em, eqn, ins):
     p = eqn.params
     body, length, reverse = p["jaxpr"], int(p["length"]), bool(p["reverse"])
-    nc, nk = p["num_consts"], p["num_carry"]
+    nc, nk = _scan_split(p)
     consts, init, xs = ins[:nc], ins[nc:nc + nk], ins[nc + nk:]
     y_avals = [v.aval for v in eqn.outvars[nk:]]
     sizes = [len(x.flat()) for x in init]

@@ -145,11 +145,20 @@ fi
 #    (the protocol's) and 960
 if want 4; then
 # (batch 30 over 5 s and 5 timed runs a method: the native C's calls of a few ms at 1 s are noisy)
+# (the kernel at batch 30 in its own process, at 1 s: on 2026-12-22 it stopped with
+# CUDA_ERROR_ILLEGAL_INSTRUCTION at 5 s in the same process as the rest, which then lost the device)
 for b in 30 960; do
-  if [ $b = 30 ]; then hz=(--horizon 5.0 --repeats 5); else hz=(--horizon 1.0); fi
-  timeout $(left $(( b == 30 ? 520 : 530 ))) python3 benchmarks/peers.py "${hz[@]}" --batch $b --methods c,jax \
-    --backends chain --executors kernel,native --precisions float32,float64 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
+  if [ $b = 30 ]; then hz=(--horizon 5.0 --repeats 5); ex=native; else hz=(--horizon 1.0); ex=kernel,native; fi
+  timeout $(left $(( b == 30 ? 515 : 530 ))) python3 benchmarks/peers.py "${hz[@]}" --batch $b --methods c,jax \
+    --backends chain --executors $ex --precisions float32,float64 --threads 1,0 --tag cpeer-b$b 2>&1 | tail -7 | tee -a runs_gpu.log
   save
+  if [ $b = 30 ]; then
+    for h in 1 5; do   # (whether the fault follows the horizon)
+      timeout $(left $(( h == 1 ? 520 : 525 ))) python3 benchmarks/peers.py --horizon $h.0 --batch 30 --methods c,jax \
+        --backends chain --executors kernel --precisions float32 --threads 0 --tag cpeer-b30-kernel-h$h 2>&1 | tail -4 | tee -a runs_gpu.log
+      save
+    done
+  fi
 done
 # the native C's round at narrower float32 lanes than the register's (libmvec's variant of each
 # width; 0 = scalar C) at the paper's 30 rollouts and 120: on an AVX-512 host 16 lanes put the 30 in

@@ -136,6 +136,21 @@ def _stacked_probe(x):
     return ys, y0, ys[::-1], ys[2:5], ys.T, jnp.stack([y0[3], y0[1], y0[1]])
 
 
+def test_scan_split_reads_both_jax_param_layouts():
+    """A scan's (consts, carries) counts: from the installed JAX's own equation (JAX 0.11 holds them
+    in ``ft_in``; earlier ones name them), and from the older layout written by hand."""
+    k = jnp.float32(2.0)
+
+    def f(c0, c1, xs):
+        return jax.lax.scan(lambda c, x: ((c[0] + k * x, c[1] * x), c[0]), (c0, c1), xs)
+
+    closed = jax.make_jaxpr(f)(jnp.float32(0.0), jnp.float32(1.0), jnp.ones(4, jnp.float32))
+    (eqn,) = [e for e in closed.jaxpr.eqns if e.primitive.name == "scan"]
+    consts, carries = jaxpr_to_c._scan_split(eqn.params)
+    assert carries == 2 and consts == len(eqn.invars) - 2 - 1    # one xs array
+    assert jaxpr_to_c._scan_split({"num_consts": 3, "num_carry": 1, "jaxpr": None}) == (3, 1)
+
+
 @pytest.mark.parametrize("lanes", [0, None])
 def test_scan_stacked_outputs(lanes):
     """Stacked scan outputs copied to `out`: whole ones by one loop (no per-element lines), the
