@@ -133,6 +133,14 @@ def trace_platform() -> str:
     return jax.default_backend()
 
 
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, else os.cpu_count())."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def native_on_default_device() -> bool:
     """ALSSA_JAX_NATIVE_ON_DEFAULT_DEVICE=1: native programs stay on JAX's default device (GPU
     programs calling the C through a Python callback), as before Engine.placement."""

@@ -28,7 +28,7 @@ about a thousand; one round of the native C over the host's lanes takes 1.2-1.4 
 lanes, 2-core AMD EPYC: 2 to 16 rollouts a step in 1.23-1.37 us, 30 in 2.41 us = two rounds;
 benchmarks/results/rollouts-native-lanes8-cpu.json) and about 1.5 us (AVX-512, 16 lanes, 2-core
 Intel Xeon: the paper's search, 30 rollouts in one round, 7.3 s for 5e6 steps; measured once, no
-record; cli.NATIVE_ROUND_US), so a batch that fits one round (rollouts <= lanes x cores) steps
+record; native_rollout.ROUND_US), so a batch that fits one round (rollouts <= lanes x cores) steps
 four to five times faster on the host, and a larger batch goes to the GPU, whose step time
 stays flat while the host's grows by a round every lanes x cores rollouts. A round costs about
 the same at any width (latency-bound): 1.2 us scalar, 1.2-1.3 us at 4 lanes (libmvec's SSE4
@@ -38,8 +38,8 @@ rollouts-native-lanes{0,2,4}-cpu.json.
 Public API
 ----------
 resolve(cfg) -> (Config, Resolution)   cfg with every "auto" of [sim] replaced; why
-rollouts_per_iteration(cfg) -> int     the rollouts one search iteration evaluates in one batch
 native_rounds(cfg, precision)          (rollouts, one round's size, rounds a native step takes)
+native_step_us(cfg, precision)         the model's microseconds of a native search step here
 native_fits_one_round(cfg, precision)  (rollouts, one round of the host's lanes x cores, fits)
 evaluation_config(cfg) -> Config       the resolved config of the float64 final evaluation
 host_only(cfg) -> str | None           why the run needs no accelerator backend (alssa-tune
@@ -55,6 +55,7 @@ import math
 import os
 from dataclasses import dataclass
 
+from ._platform import host_cores
 from .config import AUTO, Config, ConfigError
 
 GPU_PLATFORMS = ("gpu", "cuda", "rocm")
@@ -103,29 +104,16 @@ def _c_toolchain_works() -> bool:
     return toolchain_works()
 
 
-def rollouts_per_iteration(cfg: Config) -> int:
-    """The rollouts one search iteration evaluates as one batch: population x runs x scenarios x
-    sweep values (several optimisers search one after another)."""
-    return (cfg.search.population * cfg.search.runs * max(1, cfg.scenarios.count)
-            * max(1, len(cfg.objective.max_torque_sweep)))
-
-
-def host_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask, else os.cpu_count())."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
-def native_lanes(precision: str) -> int:
-    """Rollouts one native vector call runs in `precision` here (0: scalar C)."""
+def native_lanes(precision: str, rollouts: int | None = None) -> int:
+    """Rollouts one native vector call runs in `precision` here (0: scalar C): for `rollouts` a
+    step on this host's cores, the width native_rollout.lanes_for picks for them."""
     import numpy as np
 
     from .native_rollout import lanes_for
 
     try:
-        return lanes_for(np.float32 if precision == "float32" else np.float64)
+        return lanes_for(np.float32 if precision == "float32" else np.float64, rollouts=rollouts,
+                         cores=host_cores())
     except ConfigError:
         return 0
 
@@ -134,9 +122,19 @@ def native_rounds(cfg: Config, precision: str) -> tuple[int, int, int]:
     """(rollouts an iteration, rollouts one round of native C holds here = vector lanes x cores
     (0: no vector lanes), rounds a step takes: its vector calls, or scalar rollouts, over the
     cores). The model of auto's GPU-host choice and of alssa-tune's first-line estimate."""
-    rollouts, lanes, cores = rollouts_per_iteration(cfg), native_lanes(precision), host_cores()
-    rounds = math.ceil(math.ceil(rollouts / max(lanes, 1)) / cores)
-    return rollouts, lanes * cores, rounds
+    from .native_rollout import rounds
+
+    rollouts, cores = cfg.rollouts_per_iteration(), host_cores()
+    lanes = native_lanes(precision, rollouts)
+    return rollouts, lanes * cores, rounds(rollouts, lanes, cores)
+
+
+def native_step_us(cfg: Config, precision: str) -> float:
+    """The model's microseconds of one native search step here (native_rollout.step_us)."""
+    from .native_rollout import step_us
+
+    rollouts = cfg.rollouts_per_iteration()
+    return step_us(precision, rollouts, native_lanes(precision, rollouts), host_cores())
 
 
 def native_fits_one_round(cfg: Config, precision: str) -> tuple[int, int, bool]:
@@ -298,5 +296,5 @@ def evaluation_config(cfg: Config) -> Config:
 
 
 __all__ = ["Resolution", "resolve", "evaluation_config", "platform", "GPU_PLATFORMS",
-           "rollouts_per_iteration", "native_rounds", "native_fits_one_round", "native_lanes",
+           "native_rounds", "native_step_us", "native_fits_one_round", "native_lanes",
            "host_cores", "accelerator_plugins", "host_only"]

@@ -51,15 +51,6 @@ STOP_GRACE_S = 0.6                # after the first signal, how long the run may
 # For the first output line's estimate only. The scan paths: search arm-steps per second measured
 # on a 2-core CPU (peers.py).
 CPU_ARM_STEPS_PER_S = {("mjx", "scan", "float64"): 1.9e5, ("chain", "scan", "float32"): 3.0e5}
-# Native C: the microseconds of one round (every vector call of a step, one a core), by (precision,
-# lanes), the model auto.py's GPU-host choice uses. The paper's search (5e6 steps of 30 rollouts):
-# 8 float32 lanes 11.2 s in two rounds on the 2-core AMD EPYC (paper-cpu-auto/), 16 lanes 7.3 s in
-# one on the 2-core Intel Xeon (AVX-512; float64 8 lanes 14.8 s in two), float64 4 lanes 26.1 s in
-# four on the EPYC (measured once, no record); at 4 float32 / 2 float64 lanes and scalar
-# (ALSSA_JAX_NATIVE_LANES) 1.2-1.5 us (rollouts-native-lanes*-cpu.json and one float64 run, EPYC).
-NATIVE_ROUND_US = {("float32", 16): 1.46, ("float64", 8): 1.48, ("float32", 8): 1.12,
-                   ("float64", 4): 1.3, ("float32", 4): 1.25, ("float64", 2): 1.34,
-                   ("float32", 0): 1.2, ("float64", 0): 1.49}
 # The one-kernel rollout on one H100 (../shared/gpu-records/2026-12-15-h100, float32): a step is
 # latency-bound at 6.5 us up to about a thousand rollouts; 4.1e9 arm-steps/s at batch 65 536.
 KERNEL_STEP_US, KERNEL_ARM_STEPS_PER_S = 6.5, 4.1e9
@@ -74,9 +65,7 @@ def _estimate_seconds(cfg) -> tuple[float, str]:
     sim = cfg.sim
     steps = cfg.search.iterations * max(1, len(cfg.search.optimizers)) * sim.num_steps
     if sim.executor == "native":
-        _, _, rounds = auto.native_rounds(cfg, sim.precision)
-        lanes = auto.native_lanes(sim.precision)
-        return (steps * rounds * NATIVE_ROUND_US.get((sim.precision, lanes), 1.5) * 1e-6,
+        return (steps * auto.native_step_us(cfg, sim.precision) * 1e-6,
                 f"on this host's {auto.host_cores()} cores")
     if sim.executor == "kernel" and auto.platform() in auto.GPU_PLATFORMS:
         return (max(steps * KERNEL_STEP_US * 1e-6, cfg.arm_steps() / KERNEL_ARM_STEPS_PER_S),

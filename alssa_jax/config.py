@@ -646,12 +646,17 @@ class Config:
         """The config's content as a hashable tuple (no source path): an engine-cache key."""
         return tuple(getattr(self, name) for name in _SECTION_TYPES)
 
-    def arm_steps(self) -> int:
-        """Arm-steps the search simulates: population x iterations x runs x optimisers x scenarios
-        x sweep values x steps."""
+    def rollouts_per_iteration(self) -> int:
+        """The rollouts one search iteration evaluates as one batch: population x runs x scenarios
+        x sweep values (several optimisers search one after another)."""
         se = self.search
-        return (se.population * se.iterations * se.runs * max(1, len(se.optimizers))
-                * max(1, self.scenarios.count) * max(1, len(self.objective.max_torque_sweep))
+        return (se.population * se.runs * max(1, self.scenarios.count)
+                * max(1, len(self.objective.max_torque_sweep)))
+
+    def arm_steps(self) -> int:
+        """Arm-steps the search simulates: rollouts an iteration x iterations x optimisers x steps."""
+        se = self.search
+        return (self.rollouts_per_iteration() * se.iterations * max(1, len(se.optimizers))
                 * self.sim.num_steps)
 
 

@@ -24,7 +24,7 @@ make_metrics_fn(plant, controller, task, cfg)   (gains (B,), scenarios (B,)) -> 
 make_trajectory_fn(plant, controller, task, cfg)  (gains, scenario) -> Trajectory of one rollout
 build(plant, controller, task, dtype, lanes=None)  the compiled rollout (NativeFunction)
 load(closed_jaxpr, lanes=None)                  any supported jaxpr compiled (NativeFunction)
-lanes_for(dtype, lanes=None)                    rollouts a vector call runs (0: scalar C)
+lanes_for(dtype, lanes=None, rollouts=None)     rollouts a vector call runs (0: scalar C)
 compiler()                                      the C compiler command, or ConfigError
 toolchain_works()                               whether it builds an OpenMP shared object here
 cache_dir()                                     where sources and shared objects are kept
@@ -37,6 +37,7 @@ import ctypes
 import functools
 import hashlib
 import json
+import math
 import os
 import sys
 from dataclasses import dataclass
@@ -48,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import host_ffi, jaxpr_to_c
+from ._platform import host_cores
 from .cache import writable_dir
 from .config import Config, ConfigError
 from .controllers import Controller
@@ -113,9 +115,39 @@ def trace(plant, controller: Controller, task: Task, dtype, kind: str = "metrics
 _BUILT: dict[tuple, NativeFunction] = {}
 
 
-def lanes_for(dtype, lanes: int | None = None) -> int:
-    """Rollouts a vector call runs: lanes, else $ALSSA_JAX_NATIVE_LANES, else one vector
-    register's worth on this host (jaxpr_to_c.default_lanes); 0 = scalar C, one a call."""
+# The microseconds of one round (every vector call of a step, one a core), by (precision, lanes):
+# the model of the lanes choice (lanes_for), of auto's GPU-host choice and of alssa-tune's estimate.
+# The paper's search (5e6 steps of 30 rollouts): 8 float32 lanes 11.2 s in two rounds on the 2-core
+# AMD EPYC (paper-cpu-auto/), 16 lanes 7.3 s in one on the 2-core Intel Xeon (AVX-512; float64 8
+# lanes 14.8 s in two), float64 4 lanes 26.1 s in four on the EPYC (measured once, no record); at 4
+# float32 / 2 float64 lanes and scalar (ALSSA_JAX_NATIVE_LANES) 1.2-1.5 us
+# (rollouts-native-lanes*-cpu.json and one float64 run, EPYC). On the 16-core Xeon of the H100 host
+# (AVX-512) a round of 30 rollouts took 2.96 us at 16 float32 lanes, 1.43 at 8, 1.45 at 4 and 1.79
+# in scalar C (rollouts-native-lanes*-gpu.json): a narrower call is shorter where the cores are there.
+ROUND_US = {("float32", 16): 1.46, ("float64", 8): 1.48, ("float32", 8): 1.12,
+            ("float64", 4): 1.3, ("float32", 4): 1.25, ("float64", 2): 1.34,
+            ("float32", 0): 1.2, ("float64", 0): 1.49}
+ROUND_US_OTHER = 1.5     # a (precision, lanes) the table lacks
+
+
+def rounds(rollouts: int, lanes: int, cores: int) -> int:
+    """Rounds a step of `rollouts` takes: its vector calls of `lanes` (0: scalar rollouts, one a
+    call) over `cores`."""
+    return math.ceil(math.ceil(rollouts / max(lanes, 1)) / max(cores, 1))
+
+
+def step_us(precision: str, rollouts: int, lanes: int, cores: int) -> float:
+    """The model's microseconds of one step of `rollouts` (ROUND_US)."""
+    return rounds(rollouts, lanes, cores) * ROUND_US.get((precision, lanes), ROUND_US_OTHER)
+
+
+def lanes_for(dtype, lanes: int | None = None, *, rollouts: int | None = None,
+              cores: int | None = None) -> int:
+    """Rollouts a vector call runs (0 = scalar C, one a call): lanes, else $ALSSA_JAX_NATIVE_LANES,
+    else for `rollouts` a step on `cores` (default: this process's) the width whose step the model
+    makes shortest (step_us; one vector register's worth, or a half, a quarter, or scalar C: 30
+    rollouts on 16 AVX-512 cores take 8 float32 lanes, on 2 cores 16), else one register's worth
+    on this host (jaxpr_to_c.default_lanes)."""
     if lanes is None:
         env = os.environ.get("ALSSA_JAX_NATIVE_LANES", "").strip()
         if env:
@@ -123,7 +155,13 @@ def lanes_for(dtype, lanes: int | None = None) -> int:
                 lanes = int(env)
             except ValueError:
                 raise ConfigError(f"ALSSA_JAX_NATIVE_LANES: an integer >= 0, got {env!r}") from None
-    lanes = jaxpr_to_c.default_lanes(dtype) if lanes is None else lanes
+    if lanes is None:
+        lanes = jaxpr_to_c.default_lanes(dtype)
+        if rollouts is not None and lanes:
+            precision = "float64" if np.dtype(dtype) == np.float64 else "float32"
+            cores = host_cores() if cores is None else cores
+            widths = [lanes >> k for k in range(3) if lanes >> k >= 2] + [0]
+            lanes = min(widths, key=lambda w: step_us(precision, rollouts, w, cores))  # ties: wider
     if lanes < 0 or lanes & (lanes - 1):
         raise ConfigError(f"native lanes: 0 or a power of two, got {lanes}")
     return lanes
@@ -331,7 +369,8 @@ def make_metrics_fn(plant, controller: Controller, task: Task, cfg: Config, *, m
     batched Scenario (B,), like `jax.vmap(rollout_metrics)`; usable inside jit / scan.
     source: see `build` (an Engine passes its own).
     """
-    return _callback_fn(plant, controller, task, cfg, "metrics", batched=True, source=source)
+    return _callback_fn(plant, controller, task, cfg, "metrics", batched=True, source=source,
+                        rollouts=cfg.rollouts_per_iteration())
 
 
 def make_trajectory_fn(plant, controller: Controller, task: Task, cfg: Config, *,
@@ -346,21 +385,25 @@ def make_trajectory_fn(plant, controller: Controller, task: Task, cfg: Config, *
 
 
 def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lanes: int | None = None,
-                 source: str | None = None):
+                 source: str | None = None, rollouts: int | None = None):
     dtype = np.dtype(np.float64 if cfg.sim.precision == "float64" else np.float32)
-    native = build(plant, controller, task, dtype, lanes=lanes, kind=kind, source=source)
-    out_leaves, out_tree = jax.tree_util.tree_flatten(native.out_shape)   # traced once, by build
+    first = build(plant, controller, task, dtype, lanes=lanes_for(dtype, lanes, rollouts=rollouts),
+                  kind=kind, source=source)
+    out_leaves, out_tree = jax.tree_util.tree_flatten(first.out_shape)   # traced once, by build
     in_shapes = [x.shape for x in jax.tree_util.tree_leaves(_example(controller, dtype, jax.ShapeDtypeStruct))]
 
     def fn(gains, scenarios):
         scenarios = complete_scenario(plant, scenarios)
-        leaves = [jnp.asarray(x, native.dtype) for x in jax.tree_util.tree_leaves((gains, scenarios))]
+        leaves = [jnp.asarray(x, dtype) for x in jax.tree_util.tree_leaves((gains, scenarios))]
         if len(leaves) != len(in_shapes):
             raise ValueError(f"native rollout: {len(leaves)} gain and scenario arrays, expected "
                              f"{len(in_shapes)} ({controller.name}'s gains and a Scenario)")
         if not batched:
             leaves = [x[None] for x in leaves]
         batch = leaves[0].shape[0]
+        width = lanes_for(dtype, lanes, rollouts=batch)   # another batch than the config's may differ
+        native = first if width == first.lanes else build(plant, controller, task, dtype, lanes=width,
+                                                          kind=kind, source=source)
         packed = jnp.concatenate([jnp.broadcast_to(x, (batch, *shape)).reshape(batch, -1)
                                   for x, shape in zip(leaves, in_shapes)], axis=1)
         pointer = ctypes.cast(native.lib[SYMBOL], ctypes.c_void_p).value
@@ -383,6 +426,7 @@ def _callback_fn(plant, controller, task, cfg, kind: str, *, batched: bool, lane
     return fn
 
 
-__all__ = ["make_metrics_fn", "make_trajectory_fn", "build", "load", "lanes_for", "compile_c",
+__all__ = ["make_metrics_fn", "make_trajectory_fn", "build", "load", "lanes_for", "rounds", "step_us",
+           "ROUND_US", "compile_c",
            "COMPILER_OPTIONS", "compiler", "cache_dir", "trace", "NativeFunction", "CFLAGS", "ROLLOUTS",
            "stop_builds"]

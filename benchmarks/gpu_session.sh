@@ -163,10 +163,15 @@ done
 # the native C's round at narrower float32 lanes than the register's (libmvec's variant of each
 # width; 0 = scalar C) at the paper's 30 rollouts and 120: on an AVX-512 host 16 lanes put the 30 in
 # two groups over two cores, 8 in four over four, 4 in eight over eight; which round is shortest there
+# (and float64 at its widths: the float64 evaluation's, and a float64 search's, lanes choice)
 lanes_list="8 4 0"; grep -qw avx512f /proc/cpuinfo && lanes_list="16 8 4 0"
 for lanes in $lanes_list; do
   ALSSA_JAX_NATIVE_LANES=$lanes timeout $(left 525) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,120 \
     --precision float32 --backends chain --executors native --tag native-lanes$lanes 2>&1 | grep "^| chain" | tee -a runs_gpu.log
+  save
+  l64=$(( lanes / 2 )); [ $lanes = 0 ] && l64=0
+  ALSSA_JAX_NATIVE_LANES=$l64 timeout $(left 527) python3 benchmarks/rollouts.py --horizon 1.0 --batches 3,30,120 \
+    --precision float64 --backends chain --executors native --tag native-f64-lanes$l64 2>&1 | grep "^| chain" | tee -a runs_gpu.log
   save
 done
 fi

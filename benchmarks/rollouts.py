@@ -44,7 +44,7 @@ def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
     native_lanes = None
     if engine.cfg.sim.executor == "native":      # rollouts a C vector call runs (0: scalar C)
         from alssa_jax.native_rollout import lanes_for
-        native_lanes = lanes_for(engine.dtype)
+        native_lanes = lanes_for(engine.dtype, rollouts=batch)
     return {"batch": batch, "backend": cfg.sim.backend, "executor": engine.cfg.sim.executor,
             "kernel_lanes": cfg.sim.kernel_lanes, "native_lanes": native_lanes,
             "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,

@@ -33,8 +33,8 @@ def host(monkeypatch):
         monkeypatch.setattr(toolchain.shutil, "which",
                             lambda name: f"/usr/bin/{name}" if compiler else None)
         monkeypatch.setattr(auto, "host_cores", lambda: cores)
-        monkeypatch.setattr(auto, "native_lanes",
-                            lambda precision: lanes if precision == "float32" else lanes // 2)
+        monkeypatch.setattr(auto, "native_lanes", lambda precision, rollouts=None:
+                            lanes if precision == "float32" else lanes // 2)
 
     return use
 

@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import alssa_jax
@@ -211,16 +212,19 @@ def test_ctrl_c_while_importing_exits_130_without_a_traceback(tmp_path):
 @pytest.mark.parametrize("cores, lanes32, paper32, paper64", [
     (2, 8, 2 * 1.12, 4 * 1.3),        # the AMD EPYC: 30 rollouts in 2 rounds (float32), 4 (float64)
     (2, 16, 1 * 1.46, 2 * 1.48),      # the Intel Xeon, AVX-512
-    (16, 16, 1.46, 1.48),             # a GPU host's 16 cores: one round
+    (16, 16, 1.12, 1.3),              # a GPU host's 16 cores: one round, of the narrower calls
     (2, 0, 15 * 1.2, 15 * 1.49)])     # no SIMD: 15 rollouts a core
 def test_the_estimate_counts_native_rounds_of_the_hosts_lanes_and_cores(monkeypatch, cores, lanes32,
                                                                         paper32, paper64):
     """The first line's native estimate: iterations x steps x rounds (lanes x cores rollouts a
-    round) x a round's measured time; the paper's protocol is 5e6 steps."""
-    from alssa_jax import auto, cli
+    round) x a round's measured time, at the lanes lanes_for picks for the 30 rollouts; the
+    paper's protocol is 5e6 steps."""
+    from alssa_jax import auto, cli, jaxpr_to_c
 
+    monkeypatch.delenv("ALSSA_JAX_NATIVE_LANES", raising=False)
     monkeypatch.setattr(auto, "host_cores", lambda: cores)
-    monkeypatch.setattr(auto, "native_lanes", lambda p: lanes32 // (2 if p == "float64" else 1))
+    monkeypatch.setattr(jaxpr_to_c, "default_lanes",
+                        lambda dtype: lanes32 * 4 // np.dtype(dtype).itemsize)
     paper = load_config(os.path.join(ROOT, "configs", "paper.toml"))
     for precision, want_us in (("float32", paper32), ("float64", paper64)):
         cfg = paper.replace(sim=dataclasses.replace(paper.sim, backend="chain", executor="native",

@@ -136,6 +136,30 @@ def _stacked_probe(x):
     return ys, y0, ys[::-1], ys[2:5], ys.T, jnp.stack([y0[3], y0[1], y0[1]])
 
 
+def test_lanes_for_a_batch_takes_the_width_of_the_shortest_modelled_step(monkeypatch):
+    """lanes_for(rollouts=, cores=): the register's width, a half, a quarter or scalar C, whichever
+    step_us makes shortest (the 16-core H100 host ran 30 rollouts in 1.43 us a step at 8 float32
+    lanes against 2.96 at 16); an explicit width and ALSSA_JAX_NATIVE_LANES win; no batch: the
+    register's width."""
+    monkeypatch.delenv("ALSSA_JAX_NATIVE_LANES", raising=False)
+    monkeypatch.setattr(jaxpr_to_c, "default_lanes", lambda dtype: 64 // np.dtype(dtype).itemsize)
+    lanes_for = native_rollout.lanes_for
+    assert lanes_for(np.float32, rollouts=30, cores=16) == 8      # one round either way: the shorter
+    assert lanes_for(np.float32, rollouts=30, cores=2) == 16      # 8 lanes would take two rounds
+    assert lanes_for(np.float64, rollouts=30, cores=16) == 4
+    assert lanes_for(np.float32, rollouts=960, cores=16) == 16
+    assert lanes_for(np.float32) == 16 and lanes_for(np.float32, 4, rollouts=30, cores=16) == 4
+    for rollouts, cores in ((30, 16), (30, 2), (960, 16), (7, 1)):
+        best = min(native_rollout.step_us("float32", rollouts, w, cores) for w in (16, 8, 4, 0))
+        assert native_rollout.step_us("float32", rollouts, lanes_for(np.float32, rollouts=rollouts,
+                                                                     cores=cores), cores) == best
+    monkeypatch.setenv("ALSSA_JAX_NATIVE_LANES", "16")
+    assert lanes_for(np.float32, rollouts=30, cores=16) == 16
+    monkeypatch.setattr(jaxpr_to_c, "default_lanes", lambda dtype: 0)
+    monkeypatch.delenv("ALSSA_JAX_NATIVE_LANES")
+    assert lanes_for(np.float32, rollouts=30, cores=16) == 0      # no SIMD here
+
+
 def test_scan_split_reads_both_jax_param_layouts():
     """A scan's (consts, carries) counts: from the installed JAX's own equation (JAX 0.11 holds them
     in ``ft_in``; earlier ones name them), and from the older layout written by hand."""
