@@ -4,7 +4,7 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1f 1 1k 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
@@ -14,7 +14,7 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1f 1 1k 1t 2 3 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -94,6 +94,35 @@ t0=$(date +%s.%N)
 JAX_PLATFORMS=cuda,cpu timeout $(left 190) python3 -m alssa_jax.cli --config configs/paper.toml \
   --out runs/paper-gpu-cuda --force --quiet 2>&1 | tail -3 | tee -a runs_gpu.log
 echo "paper.toml JAX_PLATFORMS=cuda,cpu: process wall $(wall $t0) s" | tee -a runs_gpu.log
+save
+fi
+# 1l. the native lanes on this host, side by side in whole runs: the paper's protocol (second runs,
+#     each width built first) at 16 (AVX-512 only), 8 and 4 float32 lanes, alternated, twice each;
+#     the search seconds go to benchmarks/results/paper-lanes-ab-gpu.json
+if want 1l; then
+widths="8 4"; grep -qw avx512f /proc/cpuinfo && widths="16 8 4"
+for l in $widths; do ALSSA_JAX_NATIVE_LANES=$l timeout $(left 200) python3 -m alssa_jax.cli --config configs/paper.toml \
+  --out runs/paper-lanes-$l --force --quiet --set search.iterations=2 > /dev/null 2>&1; done     # builds
+for rep in 1 2; do for l in $widths; do
+  ALSSA_JAX_NATIVE_LANES=$l timeout $(left 300) python3 -m alssa_jax.cli --config configs/paper.toml \
+    --out runs/paper-lanes-$l-$rep --force --quiet > /dev/null 2>&1
+  echo "paper.toml lanes $l run $rep: exit $?" | tee -a runs_gpu.log
+done; done
+python3 - "$widths" <<'PY' 2>&1 | tee -a runs_gpu.log
+import json, sys, os
+sys.path.insert(0, "benchmarks")
+from _common import environment, write_record
+rows = []
+for rep in (1, 2):
+    for lanes in sys.argv[1].split():
+        path = f"runs/paper-lanes-{lanes}-{rep}/result.json"
+        if os.path.exists(path):
+            r = json.load(open(path))
+            rows.append({"lanes": int(lanes), "run": rep, "search_s": r["run_seconds"]["alssa"],
+                         "wall_s": r["wall_seconds"], "best_objective": r["best_objective"]})
+            print(f"lanes {lanes} run {rep}: search {rows[-1]['search_s']:.2f} s, wall {rows[-1]['wall_s']:.2f} s")
+write_record("paper-lanes-ab", {"env": environment(), "config": "configs/paper.toml", "rows": rows})
+PY
 save
 fi
 # 1k. issue 13: the same protocol with the search on the GPU (sim.executor = kernel), cold and a
