@@ -19,6 +19,9 @@ for pair in paper-gpu-1:paper-gpu paper-gpu-2:paper-gpu-2 paper-gpu-cuda:paper-g
   for f in tables.md result.json config.toml history.csv torques.png position_error.png convergence.png; do
     [ -f "$tmp/runs/$src/$f" ] && cp "$tmp/runs/$src/$f" "benchmarks/results/$dst/"
   done
+  # the config's relative model path was written for runs/<run>/, one folder less deep than here
+  [ -f "benchmarks/results/$dst/config.toml" ] && \
+    sed -i 's|^model = "\.\./\.\./assets/|model = "../../../assets/|' "benchmarks/results/$dst/config.toml"
 done
 if [ -f "$tmp/runs_gpu.log" ]; then
   if [ "${APPEND:-0}" = 1 ]; then cat "$tmp/runs_gpu.log" >> benchmarks/results/gpu-session.log

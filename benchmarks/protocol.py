@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     if len(rows) > 1:
         for r in rows:
             r["wall_vs_first"] = r["wall_s"] / rows[0]["wall_s"]
-    record = {"env": environment(), "config": args.config, "overrides": args.set, "rows": rows}
+    record = {"env": environment(), "config": shown(args.config), "overrides": args.set, "rows": rows}
     tag = "-".join(f"K{r['runs']}" for r in rows)
     path = write_record(f"protocol-{tag}-T{rows[0]['iterations']}", record)
     print(table(rows, ["runs", "backend", "executor", "precision", "unroll", "compile_s", "run_s", "wall_s",
