@@ -241,6 +241,9 @@ fi
 #     the numpy loop (the rounding changes)
 if want 3c && [ "$(rem)" -gt 60 ]; then
   FMA="--xla_backend_extra_options=-nvptx-fma-level=2"
+  # a cache of its own: JAX's cache key holds no backend extra options, so with stage 3's cache the
+  # flag silently took stage 3's kernels (2026-12-22: compile 0.6 s, the same J to the last digit)
+  export ALSSA_JAX_CACHE=$PWD/runs/cache-fma2
   r=$(rem); XLA_FLAGS="${XLA_FLAGS:-} $FMA" timeout $(( r - 25 )) python3 benchmarks/rollouts.py --horizon 1.0 \
     --batches 30,65536 --precision float32 --backends pallas --kernel-lanes 1,8 --tag gpu-pallas-fma2 2>&1 | tail -7 | tee -a runs_gpu.log
   save
