@@ -11,8 +11,9 @@ emitters: the scan rollout compiles 18-30 % faster and runs 8-15 % faster (batch
 benchmarks/results/rollouts-emitters-*-cpu.json). Other versions do not get the flag: XLA aborts
 the process on a flag it does not know.
 
-The flags only touch the CPU backend; GPU runs ignore them. Set ALSSA_JAX_NO_XLA_FLAGS=1 to leave
-XLA_FLAGS untouched.
+On a GPU, LLVM's FMA contraction for XLA's NVPTX code (GPU_FMA_FLAG: the one-kernel rollout 16-20 %
+faster on an H100); the CPU flags do not touch the GPU backend. Set ALSSA_JAX_NO_XLA_FLAGS=1 to
+leave XLA_FLAGS untouched.
 
 trace_platform() is the platform programs are built for: JAX's default one, that of the device
 `jax.default_device` names in this thread, or inside `building_for("gpu")` the one named (to trace
@@ -71,12 +72,27 @@ def cpu_flags(current: str) -> list[str]:
     return flags
 
 
+# LLVM's FMA contraction in XLA's NVPTX code generation (its GPU kernels, the one-kernel rollout's
+# Triton code included; XLA's CPU code contracts already). On one H100 (2026-12-22, side by side
+# in one call, rollouts-gpu-pallas{,-fma2}-gpu.json) the float32 kernel's step went 8.1 -> 6.5 us at
+# batch 30 and 16.7 -> 14.4 us at 65 536 (3.9e9 -> 4.6e9 arm-steps/s), J against the numpy loop
+# 8.1e-7 relative (7.2e-7 without). The option is LLVM's, parsed at start on every jaxlib.
+GPU_FMA_FLAG = "--xla_backend_extra_options=-nvptx-fma-level=2"
+
+
+def gpu_flags(current: str) -> list[str]:
+    """The GPU flags set_xla_flags appends to XLA_FLAGS = current (none over the user's own
+    backend extra options)."""
+    return [] if "xla_backend_extra_options" in current else [GPU_FMA_FLAG]
+
+
 def set_xla_flags() -> bool:
-    """Append cpu_flags() to XLA_FLAGS unless the user set fast-math. Returns True if set."""
+    """Append cpu_flags() (unless the user set fast-math) and gpu_flags() to XLA_FLAGS. Returns
+    True if any was set."""
     if os.environ.get("ALSSA_JAX_NO_XLA_FLAGS"):
         return False
     current = os.environ.get("XLA_FLAGS", "")
-    flags = cpu_flags(current)
+    flags = cpu_flags(current) + gpu_flags(current)
     if not flags:
         return False
     if "jax" in sys.modules and getattr(sys.modules["jax"], "_src", None) is not None:
@@ -160,7 +176,7 @@ def building_for(platform: str):
         raise ValueError(f"building_for: allowed cpu or gpu, got {platform!r}")
     token = _BUILDING_FOR.set(platform)
     try:
-        with _abstract_gpu() if platform == "gpu" else contextlib.nullcontext():
+        with abstract_gpu() if platform == "gpu" else contextlib.nullcontext():
             yield
     finally:
         _BUILDING_FOR.reset(token)
@@ -170,8 +186,8 @@ def building_for(platform: str):
 BUILD_GPU_KIND = "NVIDIA H100"
 
 
-def _abstract_gpu():
-    """From JAX 0.11, Pallas' Triton lowering asks the default device for its architecture and
+def abstract_gpu():
+    """A context for lowering GPU programs on this host. From JAX 0.11, Pallas' Triton lowering asks the default device for its architecture and
     fails on a CPU host unless an abstract mesh names a GPU; earlier JAX takes it from the
     lowering's target and has no abstract device (then: nothing to do)."""
     import jax

@@ -43,7 +43,7 @@ import numpy as np
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pl_triton
 
-from ._platform import trace_platform
+from ._platform import abstract_gpu, trace_platform
 from .closed_loop import finish, initial_state, metrics_step, zero_sums
 from .config import ConfigError
 from .controllers import Controller
@@ -287,7 +287,7 @@ def lower_for_gpu(engine, controller: str, batch: int = BLOCK, *, fixed_scenario
     Works on a host without a GPU: what a GPU build would compile (jax.stages.Lowered).
     fixed_scenario: bake the config's scenario in (make_metrics_fn's fixed_scenario).
     """
-    with engine.precision():
+    with engine.precision(), abstract_gpu():
         fixed = engine.scenario() if fixed_scenario else None
         fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, engine.cfg,
                              interpret=False, fixed_scenario=fixed)

@@ -4,7 +4,7 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c 3d; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
@@ -14,7 +14,7 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c 3d}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -249,6 +249,17 @@ if want 3c && [ "$(rem)" -gt 60 ]; then
   save
   r=$(rem); [ "$r" -gt 25 ] && XLA_FLAGS="${XLA_FLAGS:-} $FMA" timeout $(( r - 5 )) python3 benchmarks/peers.py --horizon 1.0 \
     --batch 30 --methods jax --backends chain --executors kernel --precisions float32 --tag fma2-b30 2>&1 | tail -4 | tee -a runs_gpu.log
+  save
+fi
+# 3d. the shipped GPU flags (_platform.GPU_FMA_FLAG) on a compile cache of their own: the kernel's
+#     J against the numpy loop in both precisions, batch 30, and its speed at 30 and 65 536
+if want 3d && [ "$(rem)" -gt 40 ]; then
+  export ALSSA_JAX_CACHE=$PWD/runs/cache-3d
+  r=$(rem); timeout $(( r - 5 )) python3 benchmarks/peers.py --horizon 1.0 --batch 30 --methods jax --backends chain \
+    --executors kernel --precisions float32,float64 --tag kernel-default-flags-b30 2>&1 | tail -4 | tee -a runs_gpu.log
+  save
+  r=$(rem); [ "$r" -gt 30 ] && timeout $(( r - 5 )) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 \
+    --precision float32 --backends pallas --kernel-lanes 1 --tag gpu-pallas-default-flags 2>&1 | tail -4 | tee -a runs_gpu.log
   save
 fi
 echo "total $(( $(date +%s) - START )) s" | tee -a runs_gpu.log
