@@ -76,14 +76,20 @@ def cpu_flags(current: str) -> list[str]:
 # Triton code included; XLA's CPU code contracts already). On one H100 (2026-12-22, side by side
 # in one call, rollouts-gpu-pallas{,-fma2}-gpu.json) the float32 kernel's step went 8.1 -> 6.5 us at
 # batch 30 and 16.7 -> 14.4 us at 65 536 (3.9e9 -> 4.6e9 arm-steps/s), J against the numpy loop
-# 8.1e-7 relative (7.2e-7 without). The option is LLVM's, parsed at start on every jaxlib.
+# 8.1e-7 relative (7.2e-7 without). XLA hands the option to LLVM, which ends the process on one it
+# does not know: only the jaxlib versions it was run with get it (CPU and GPU builds alike).
 GPU_FMA_FLAG = "--xla_backend_extra_options=-nvptx-fma-level=2"
+GPU_FMA_JAXLIB = ((0, 10), (0, 13))   # run with 0.10.2, 0.11.2 (the H100) and 0.12.1: [from, to)
 
 
 def gpu_flags(current: str) -> list[str]:
     """The GPU flags set_xla_flags appends to XLA_FLAGS = current (none over the user's own
-    backend extra options)."""
-    return [] if "xla_backend_extra_options" in current else [GPU_FMA_FLAG]
+    backend extra options, none on a jaxlib outside GPU_FMA_JAXLIB)."""
+    lo, hi = GPU_FMA_JAXLIB
+    version = _jaxlib_minor()
+    if "xla_backend_extra_options" in current or version is None or not lo <= version < hi:
+        return []
+    return [GPU_FMA_FLAG]
 
 
 def set_xla_flags() -> bool:

@@ -284,7 +284,11 @@ def test_loop_emitters_only_on_the_jaxlib_they_were_measured_with(monkeypatch):
     monkeypatch.setattr(_platform, "_jaxlib_minor", lambda: lo)
     assert _platform.LOOP_EMITTERS_FLAG not in _platform.cpu_flags("--xla_cpu_use_fusion_emitters=true")
     assert _platform.cpu_flags("--xla_cpu_enable_fast_math=false") == []
-    assert _platform.gpu_flags("") == [_platform.GPU_FMA_FLAG]
+    lo, hi = _platform.GPU_FMA_JAXLIB
+    for version, wanted in [(lo, True), ((lo[0], lo[1] - 1), False), (hi, False), (None, False)]:
+        monkeypatch.setattr(_platform, "_jaxlib_minor", lambda: version)
+        assert (_platform.gpu_flags("") == [_platform.GPU_FMA_FLAG]) == wanted, version
+    monkeypatch.setattr(_platform, "_jaxlib_minor", lambda: lo)
     assert _platform.gpu_flags("--xla_backend_extra_options=-nvptx-fma-level=1") == []
 
 
