@@ -77,9 +77,10 @@ def cpu_flags(current: str) -> list[str]:
 # in one call, rollouts-gpu-pallas{,-fma2}-gpu.json) the float32 kernel's step went 8.1 -> 6.5 us at
 # batch 30 and 16.7 -> 14.4 us at 65 536 (3.9e9 -> 4.6e9 arm-steps/s), J against the numpy loop
 # 8.1e-7 relative (7.2e-7 without). XLA hands the option to LLVM, which ends the process on one it
-# does not know: only the jaxlib versions it was run with get it (CPU and GPU builds alike).
+# does not know (jaxlib 0.12.1's CPU build: "xla: Unknown command line argument
+# '-nvptx-fma-level=2'", exit 1): only the jaxlib versions it ran with get it.
 GPU_FMA_FLAG = "--xla_backend_extra_options=-nvptx-fma-level=2"
-GPU_FMA_JAXLIB = ((0, 10), (0, 13))   # run with 0.10.2, 0.11.2 (the H100) and 0.12.1: [from, to)
+GPU_FMA_JAXLIB = ((0, 10), (0, 12))   # run with 0.10.2 and 0.11.2 (the H100); 0.12.1 ends: [from, to)
 
 
 def gpu_flags(current: str) -> list[str]:

@@ -293,17 +293,23 @@ def test_loop_emitters_only_on_the_jaxlib_they_were_measured_with(monkeypatch):
 
 
 def test_the_xla_flags_are_set_before_jax_starts_and_jax_accepts_them():
-    """A fresh process: importing alssa_jax appends the CPU and GPU flags, and JAX (which aborts on
+    """(jaxlib 0.12.1 ended the process on the GPU flag: it is gated by version.) A fresh process: importing alssa_jax appends the CPU and GPU flags, and JAX (which aborts on
     a flag it does not know) compiles and runs with them; the user's own options are kept."""
     code = ("import os, alssa_jax, jax, jax.numpy as jnp; "
             "print(os.environ['XLA_FLAGS']); print(float(jax.jit(lambda x: jnp.sin(x) * x)(2.0)))")
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "ALSSA_JAX_NO_XLA_FLAGS")}
+    from alssa_jax import _platform
+
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
     flags, value = out.stdout.split("\n")[:2]
-    assert "--xla_cpu_enable_fast_math=true" in flags and "-nvptx-fma-level=2" in flags
+    lo, hi = _platform.GPU_FMA_JAXLIB
+    assert "--xla_cpu_enable_fast_math=true" in flags
+    assert ("-nvptx-fma-level=2" in flags) == (lo <= _platform._jaxlib_minor() < hi)
     assert float(value) == pytest.approx(np.sin(2.0) * 2.0, rel=1e-6)
+    if not lo <= _platform._jaxlib_minor() < hi:
+        return                       # the user's own NVPTX option would end this jaxlib too
     env["XLA_FLAGS"] = "--xla_backend_extra_options=-nvptx-fma-level=0"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)
