@@ -21,8 +21,9 @@ float64:
 (compiled C on the host CPU) when the search ran native C, or ran the one-kernel rollout on a GPU
 host with a C compiler; otherwise the scan executor.
 
-Why native beats the kernel at a small batch on a GPU host (an estimate from records of other
-machines; `gpu_session.sh` stages 1 and 1k measure both there): one kernel step is latency-bound,
+Why native beats the kernel at a small batch on a GPU host (measured on one H100's 16-core host,
+benchmarks/results/gpu-2026-12-22-h100: the paper's search 5.4 s native, 31.6 s on the kernel;
+the model below predicted it from records of other machines): one kernel step is latency-bound,
 6.5 us at batch 30 on an H100 (../shared/gpu-records/2026-12-15-h100), whatever the batch up to
 about a thousand; one round of the native C over the host's lanes takes 1.2-1.4 us (AVX2, 8 float32
 lanes, 2-core AMD EPYC: 2 to 16 rollouts a step in 1.23-1.37 us, 30 in 2.41 us = two rounds;
@@ -51,7 +52,6 @@ platform() -> str                      jax.default_backend() (the query tests mo
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 
