@@ -60,14 +60,18 @@ def _jaxlib_minor() -> tuple[int, int] | None:
     return None
 
 
+def _jaxlib_in(bounds: tuple[tuple[int, int], tuple[int, int]]) -> bool:
+    """Whether the installed jaxlib's (major, minor) lies in bounds = [from, to); False unknown."""
+    version = _jaxlib_minor()
+    return version is not None and bounds[0] <= version < bounds[1]
+
+
 def cpu_flags(current: str) -> list[str]:
     """The flags set_xla_flags appends to XLA_FLAGS = current (empty if the user set fast-math)."""
     if "xla_cpu_enable_fast_math" in current:
         return []
     flags = list(CPU_FAST_MATH_FLAGS)
-    lo, hi = LOOP_EMITTERS_JAXLIB
-    version = _jaxlib_minor()
-    if "xla_cpu_use_fusion_emitters" not in current and version is not None and lo <= version < hi:
+    if "xla_cpu_use_fusion_emitters" not in current and _jaxlib_in(LOOP_EMITTERS_JAXLIB):
         flags.append(LOOP_EMITTERS_FLAG)
     return flags
 
@@ -86,9 +90,7 @@ GPU_FMA_JAXLIB = ((0, 10), (0, 12))   # run with 0.10.2 and 0.11.2 (the H100); 0
 def gpu_flags(current: str) -> list[str]:
     """The GPU flags set_xla_flags appends to XLA_FLAGS = current (none over the user's own
     backend extra options, none on a jaxlib outside GPU_FMA_JAXLIB)."""
-    lo, hi = GPU_FMA_JAXLIB
-    version = _jaxlib_minor()
-    if "xla_backend_extra_options" in current or version is None or not lo <= version < hi:
+    if "xla_backend_extra_options" in current or not _jaxlib_in(GPU_FMA_JAXLIB):
         return []
     return [GPU_FMA_FLAG]
 
@@ -194,9 +196,9 @@ BUILD_GPU_KIND = "NVIDIA H100"
 
 
 def abstract_gpu():
-    """A context for lowering GPU programs on this host. From JAX 0.11, Pallas' Triton lowering asks the default device for its architecture and
-    fails on a CPU host unless an abstract mesh names a GPU; earlier JAX takes it from the
-    lowering's target and has no abstract device (then: nothing to do)."""
+    """A context for lowering GPU programs on a host without one. From JAX 0.11, Pallas' Triton
+    lowering asks the default device for its architecture and fails on a CPU host unless an
+    abstract mesh names a GPU; earlier JAX has no abstract device (then: nothing to do)."""
     import jax
 
     abstract_device = getattr(jax.sharding, "AbstractDevice", None)

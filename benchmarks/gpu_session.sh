@@ -4,7 +4,7 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c 3d; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
@@ -14,7 +14,7 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c 3d}
+STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -174,7 +174,7 @@ fi
 #    (the protocol's) and 960
 if want 4; then
 # (batch 30 over 5 s and 5 timed runs a method: the native C's calls of a few ms at 1 s are noisy)
-# (the kernel at batch 30 in its own process, at 1 s: on 2026-12-22 it stopped with
+# (the kernel at batch 30 in processes of its own, at 1 s and 5 s: on 2026-12-22 it stopped once with
 # CUDA_ERROR_ILLEGAL_INSTRUCTION at 5 s in the same process as the rest, which then lost the device)
 for b in 30 960; do
   if [ $b = 30 ]; then hz=(--horizon 5.0 --repeats 5); ex=native; else hz=(--horizon 1.0); ex=kernel,native; fi
@@ -235,31 +235,15 @@ if want 7 && [ "$(rem)" -gt 40 ]; then   # the same step with XLA's fusion pass 
     python3 benchmarks/hlo_probe.py --variants float32-concat,float64-concat --tag nofusion --max-seconds 25 2>&1 | tail -5 | tee -a runs_gpu.log
   save
 fi
-# 3c. issue 13: the one-kernel rollout with LLVM's FMA contraction (-nvptx-fma-level=2): compiled
-#     for an H100 without a GPU it cuts the float32 step loop 5 741 -> 4 671 SASS instructions
-#     (benchmarks/README.md, "Compile-only builds"); its speed against stage 3, and its J against
-#     the numpy loop (the rounding changes)
-if want 3c && [ "$(rem)" -gt 60 ]; then
-  FMA="--xla_backend_extra_options=-nvptx-fma-level=2"
-  # a cache of its own: JAX's cache key holds no backend extra options, so with stage 3's cache the
-  # flag silently took stage 3's kernels (2026-12-22: compile 0.6 s, the same J to the last digit)
-  export ALSSA_JAX_CACHE=$PWD/runs/cache-fma2
-  r=$(rem); XLA_FLAGS="${XLA_FLAGS:-} $FMA" timeout $(( r - 25 )) python3 benchmarks/rollouts.py --horizon 1.0 \
-    --batches 30,65536 --precision float32 --backends pallas --kernel-lanes 1,8 --tag gpu-pallas-fma2 2>&1 | tail -7 | tee -a runs_gpu.log
-  save
-  r=$(rem); [ "$r" -gt 25 ] && XLA_FLAGS="${XLA_FLAGS:-} $FMA" timeout $(( r - 5 )) python3 benchmarks/peers.py --horizon 1.0 \
-    --batch 30 --methods jax --backends chain --executors kernel --precisions float32 --tag fma2-b30 2>&1 | tail -4 | tee -a runs_gpu.log
-  save
-fi
-# 3d. the shipped GPU flags (_platform.GPU_FMA_FLAG) on a compile cache of their own: the kernel's
-#     J against the numpy loop in both precisions, batch 30, and its speed at 30 and 65 536
-if want 3d && [ "$(rem)" -gt 40 ]; then
-  export ALSSA_JAX_CACHE=$PWD/runs/cache-3d
-  r=$(rem); timeout $(( r - 5 )) python3 benchmarks/peers.py --horizon 1.0 --batch 30 --methods jax --backends chain \
-    --executors kernel --precisions float32,float64 --tag kernel-default-flags-b30 2>&1 | tail -4 | tee -a runs_gpu.log
-  save
-  r=$(rem); [ "$r" -gt 30 ] && timeout $(( r - 5 )) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 \
-    --precision float32 --backends pallas --kernel-lanes 1 --tag gpu-pallas-default-flags 2>&1 | tail -4 | tee -a runs_gpu.log
+# 3c. issue 13: the one-kernel rollout without LLVM's FMA contraction, the baseline of the
+#     default GPU flag (_platform.GPU_FMA_FLAG, in stage 3 and stage 4's J checks; on one H100
+#     it ran the float32 step 16-20 % faster): no alssa_jax XLA flags, on a compile cache of its
+#     own (JAX's cache key holds no backend extra options, so a shared cache hands either run the
+#     other's kernels: on 2026-12-22 a first try took stage 3's, compile 0.6 s, the same J)
+if want 3c && [ "$(rem)" -gt 45 ]; then
+  r=$(rem); ALSSA_JAX_NO_XLA_FLAGS=1 ALSSA_JAX_CACHE=$PWD/runs/cache-no-flags timeout $(( r - 5 )) \
+    python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65536 --precision float32 --backends pallas \
+    --kernel-lanes 1,8 --tag gpu-pallas-no-flags 2>&1 | tail -7 | tee -a runs_gpu.log
   save
 fi
 echo "total $(( $(date +%s) - START )) s" | tee -a runs_gpu.log
