@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .registry import (ALSSA_DEFAULTS, CHECKPOINTS, CONTROLLER_GAINS, CONTROLLER_NAMES, DYNAMICS,
-                       EXECUTORS, INTEGRATORS, KERNEL_LANES, MIN_POPULATION, OPTIMIZER_NAMES,
+                       EXECUTORS, INTEGRATORS, KERNEL_LANES, KERNEL_MATH, MIN_POPULATION, OPTIMIZER_NAMES,
                        PRECISIONS, REFINE_MODES)
 
 AUTO = "auto"                    # sim.backend / executor / precision: this host's fastest path (auto.py)
@@ -211,6 +211,9 @@ class SimConfig:
     unroll: int = 1                    # lax.scan unroll of the time loop
     kernel_lanes: int = 1              # registry.KERNEL_LANES: GPU threads per rollout of executor
                                        # "kernel": 1 (a rollout a thread) or 8 (a joint a thread)
+    kernel_math: str = "fast"          # registry.KERNEL_MATH: the kernel's float32 exp, log, tanh,
+                                       # sin, cos, division: "fast" (hardware approximations) or
+                                       # "accurate" (libdevice); float64 is always accurate
 
     def __post_init__(self):
         _coerce_fields("sim", self)
@@ -233,6 +236,7 @@ class SimConfig:
         _positive("sim.divergence_threshold", self.divergence_threshold)
         _int_range("sim.unroll", self.unroll, 1, MAX_UNROLL)
         _one_of("sim.kernel_lanes", self.kernel_lanes, KERNEL_LANES)
+        _one_of("sim.kernel_math", self.kernel_math, KERNEL_MATH)
 
     @property
     def num_steps(self) -> int:

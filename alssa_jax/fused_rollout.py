@@ -48,6 +48,7 @@ from .closed_loop import finish, initial_state, metrics_step, zero_sums
 from .config import ConfigError
 from .controllers import Controller
 from .joints import LANE_WIDTH, Lanes, PerJoint
+from .kernel_math import kernel_body
 from .plant import Plant, complete_scenario
 from .types import NUM_JOINTS as N, Metrics, Scenario, Task
 
@@ -109,7 +110,15 @@ def _fixed_scenario(fixed, joint, scalar):
                     **{f: scalar(float(getattr(fixed, f))) for f in SCALAR_FIELDS})
 
 
-def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task, fixed=None):
+def _body_metrics(plant, controller, task, gains, scenario, math):
+    """per_joint_metrics, its float32 elementary functions evaluated as math = (sim.kernel_math,
+    native) says (kernel_math.kernel_body)."""
+    body = lambda g, s: per_joint_metrics(plant, controller, task, g, s)
+    return kernel_body(body, math[0], native=math[1])(gains, scenario)
+
+
+def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task, fixed=None,
+            math=("accurate", False)):
     """One block of rollouts, the whole horizon (per_joint_metrics on the block's tile)."""
     row = lambda i: in_ref[i, :]
     num_gains = len(controller.gain_names)
@@ -122,7 +131,7 @@ def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task
     else:
         const = lambda v: jnp.full(in_ref.shape[1:], v, in_ref.dtype)
         scenario = _fixed_scenario(fixed, lambda v6: PerJoint(const(float(v)) for v in v6), const)
-    m = per_joint_metrics(plant, controller, task, gains, scenario)
+    m = _body_metrics(plant, controller, task, gains, scenario, math)
     outputs = ([m.objective, *m.steady_mean_error, *m.steady_max_error, *m.torque_variation,
                 *m.peak_torque, jnp.where(m.diverged, 1.0, 0.0).astype(m.objective.dtype)])
     out = jnp.zeros(out_ref.shape, m.objective.dtype)
@@ -132,7 +141,7 @@ def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task
 
 
 def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task,
-                  fixed=None):
+                  fixed=None, math=("accurate", False)):
     """One block of LANE_BLOCK rollouts (rows), the whole horizon, joints across the lanes."""
     w = LANE_WIDTH
     rows = out_ref.shape[0]
@@ -149,7 +158,7 @@ def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task
             return Lanes(tile)
         scenario = _fixed_scenario(fixed, joint,
                                    lambda v: jnp.full((rows, 1), v, in_ref.dtype))
-    m = per_joint_metrics(plant, controller, task, gains, scenario)
+    m = _body_metrics(plant, controller, task, gains, scenario, math)
     out = jnp.zeros((rows, LANE_OUT // w, w), m.objective.dtype)
     head = _place(_place(jnp.zeros((rows, w), out.dtype), m.objective, 0, 1),
                   jnp.where(m.diverged, 1.0, 0.0).astype(out.dtype), 1, 1)
@@ -227,6 +236,7 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     lanes = 1 if cfg is None else cfg.sim.kernel_lanes     # checked by SimConfig
     if interpret is None:
         interpret = trace_platform() != "gpu"
+    math = ("accurate" if cfg is None else cfg.sim.kernel_math, not interpret)
     fixed = None
     if fixed_scenario is not None:
         fixed = complete_scenario(plant, jax.tree_util.tree_map(np.asarray, fixed_scenario))
@@ -242,7 +252,7 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
 
     def call(packed):
         kernel = functools.partial(body, plant=plant, controller=controller, task=task,
-                                   fixed=fixed)
+                                   fixed=fixed, math=math)
         width = packed.shape[axis]
         out_shape = (out_w, width) if axis == 1 else (width, out_w)
         with warnings.catch_warnings():   # JAX 0.11 warns at every Triton lowering

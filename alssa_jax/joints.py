@@ -381,22 +381,33 @@ def per_rollout(x, like):
 def rbf_features(x, centres, width):
     """Eq. 14: h_j = exp(-||x - c_j 1||^2 / (2 b^2)); x (..., n) -> h (..., m).
 
-    Per-joint layout: h is a tuple over the m centres; lane layout (x a tuple of Lanes): a tuple
-    of (block, 1) columns.
+    The centres c_j are scalars, so ||x - c_j 1||^2 = S - 2 c_j T + n c_j^2 with S = sum_k x_k^2 and
+    T = sum_k x_k: two sums serve all m centres (a step's 12 x 13 differences were about 300
+    GPU instructions). Per-joint layout: h is a tuple over the m centres; lane layout (x a tuple of
+    Lanes): a tuple of (block, 1) columns.
     """
+    a = -0.5 / width ** 2
+
+    def exponent(S, T, n, c):           # -||x - c 1||^2 / (2 b^2)
+        c = float(c)
+        return a * S + (-2.0 * a * c) * T + a * n * c * c
+
     if isinstance(x, tuple):
         valid, zero = x[0].valid(), jnp.zeros((), x[0].value.dtype)
-        sq = lambda c: jnp.sum(jnp.where(valid, sum((p.value - float(c)) ** 2 for p in x), zero),
-                               axis=-1, keepdims=True)
-        return tuple(jnp.exp(-sq(c) / (2.0 * width ** 2)) for c in centres)
+        lane_sum = lambda v: jnp.sum(jnp.where(valid, v, zero), axis=-1, keepdims=True)
+        S = lane_sum(sum(p.value * p.value for p in x))
+        T = lane_sum(sum(p.value for p in x))
+        return tuple(jnp.exp(exponent(S, T, NUM_JOINTS * len(x), c)) for c in centres)
     if isinstance(x, PerJoint):
         xp = xp_of(x.items[0])
-        return tuple(xp.exp(-sum(((xk - float(c)) ** 2 for xk in x.items), 0.0) / (2.0 * width ** 2))
-                     for c in centres)
+        S = sum((xk * xk for xk in x.items), 0.0)
+        T = sum(x.items, 0.0)
+        return tuple(xp.exp(exponent(S, T, len(x.items), c)) for c in centres)
     xp = array_namespace(x)
+    S, T = xp.sum(x * x, axis=-1)[..., None], xp.sum(x, axis=-1)[..., None]
     c = xp.asarray(centres, dtype=x.dtype)
-    sq = xp.sum((x[..., None, :] - c[:, None]) ** 2, axis=-1)
-    return xp.exp(-sq / (2.0 * width ** 2))
+    n = x.shape[-1]
+    return xp.exp(a * S + (-2.0 * a) * c * T + (a * n) * c * c)
 
 
 def rbf_output(weights, h):
@@ -412,11 +423,11 @@ def rbf_output(weights, h):
 def rbf_step(weights, h, s, rate):
     """W + rate h s^T; weights (..., m, 6), h (..., m), s (..., 6)."""
     if isinstance(h, tuple) and isinstance(s, Lanes):
-        return tuple(w + rate * (hc * s) for w, hc in zip(weights, h))
+        return tuple(w + (rate * hc) * s for w, hc in zip(weights, h))
     if isinstance(h, tuple):
-        return tuple(PerJoint(w[i] + rate * (hc * s[i]) for i in range(len(s)))
+        return tuple(PerJoint(w[i] + (rate * hc) * s[i] for i in range(len(s)))
                      for w, hc in zip(weights, h))
-    return weights + rate * (h[..., :, None] * s[..., None, :])
+    return weights + (rate * h)[..., :, None] * s[..., None, :]
 
 
 def rbf_zeros(num_centres: int, like):

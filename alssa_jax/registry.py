@@ -45,6 +45,10 @@ ALSSA_DEFAULTS = {"w_max": 0.9, "w_min": 0.4, "b0": 0.75, "k0": 0.2}
 # 8: a joint a thread, fused_rollout.py).
 KERNEL_LANES = (1, 8)
 
+# sim.kernel_math: how the one-kernel executor evaluates float32 exp, log, tanh, sin, cos and
+# divisions (kernel_math.py): "fast" (the GPU's hardware approximations) or "accurate" (libdevice).
+KERNEL_MATH = ("fast", "accurate")
+
 # search.refine_checkpoint: what reverse mode through the metrics scan stores
 # (closed_loop.scan_steps).
 CHECKPOINTS = ("none", "step", "nested")

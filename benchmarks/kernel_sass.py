@@ -3,7 +3,7 @@
     pip install triton==3.5.0          # its compiler, ptxas and cuobjdump; no GPU needed
     python benchmarks/kernel_sass.py [--precision float32,float64] [--integrator euler]
         [--controller alssa_rbftsm] [--arch 90] [--kernel-lanes 1,8] [--tag lanes]
-        [--fixed-scenario]
+        [--fixed-scenario] [--kernel-math fast,accurate]
 
 Lowers the kernel for CUDA (as the GPU run would), compiles its Triton IR with the pip Triton for
 sm_<arch>, and reports per precision and kernel variant (sim.kernel_lanes: 1 = a rollout a thread,
@@ -17,6 +17,7 @@ benchmarks/results/kernel-sass[-<tag>]-<platform>.json.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import re
 import subprocess
@@ -35,7 +36,7 @@ from _gpu_target import sass_loop_profile  # noqa: E402
 
 
 def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1,
-                fixed: bool = False) -> str:
+                fixed: bool = False, math: str = "fast") -> str:
     """The kernel's Triton IR (text) as JAX lowers it for CUDA."""
     from jax._src.pallas.triton import pallas_call_registration as registration
 
@@ -50,7 +51,7 @@ def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1
     registration.lowering.lower_jaxpr_to_triton_module = capture
     try:
         cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
-                                   integrator=integrator, kernel_lanes=lanes))
+                                   integrator=integrator, kernel_lanes=lanes, kernel_math=math))
         lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed)
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
@@ -59,7 +60,7 @@ def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1
 
 
 def measure(precision: str, integrator: str, controller: str, arch: int, lanes: int = 1,
-            fixed: bool = False) -> dict:
+            fixed: bool = False, math: str = "fast") -> dict:
     import triton
     from triton.backends.compiler import GPUTarget
 
@@ -68,7 +69,7 @@ def measure(precision: str, integrator: str, controller: str, arch: int, lanes: 
         previous_cache = os.environ.get("TRITON_CACHE_DIR")
         os.environ["TRITON_CACHE_DIR"] = tmp        # time a cold compile, as on a fresh GPU host
         src = Path(tmp) / "kernel.ttir"
-        src.write_text(kernel_ttir(precision, integrator, controller, lanes, fixed))
+        src.write_text(kernel_ttir(precision, integrator, controller, lanes, fixed, math))
         t0 = time.perf_counter()
         try:
             kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
@@ -88,7 +89,7 @@ def measure(precision: str, integrator: str, controller: str, arch: int, lanes: 
                               capture_output=True, text=True, check=True).stdout
     num = lambda pattern: int(re.search(pattern, info).group(1))
     return {"precision": precision, "integrator": integrator, "controller": controller,
-            "kernel_lanes": lanes, "fixed_scenario": fixed,
+            "kernel_lanes": lanes, "fixed_scenario": fixed, "kernel_math": math,
             "arch": f"sm_{arch}", "triton": triton.__version__,
             "triton_compile_s": round(compile_s, 1), "registers": num(r"Used (\d+) registers"),
             "spill_store_bytes": num(r"(\d+) bytes spill stores"),
@@ -102,6 +103,7 @@ def main() -> None:
     ap.add_argument("--controller", default="alssa_rbftsm")
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--kernel-lanes", default="1", help="sim.kernel_lanes values, e.g. 1,8")
+    ap.add_argument("--kernel-math", default="fast", help="sim.kernel_math values, e.g. fast,accurate")
     ap.add_argument("--tag", default="", help="record name suffix: kernel-sass-<tag>")
     ap.add_argument("--fixed-scenario", action="store_true",
                     help="also the kernels with the scenario built in (a nominal search's)")
@@ -112,14 +114,15 @@ def main() -> None:
         sys.exit("kernel_sass.py needs Triton's compiler: pip install triton==3.5.0")
     rows = []
     name = "kernel-sass" + (f"-{args.tag}" if args.tag else "")
-    for lanes in (int(x) for x in args.kernel_lanes.split(",")):
-        for fixed in ((False, True) if args.fixed_scenario else (False,)):
-            for precision in args.precision.split(","):
-                rows.append(measure(precision, args.integrator, args.controller, args.arch, lanes,
-                                    fixed))
-                print(rows[-1], flush=True)
-                write_record(name, {"env": environment(), "rows": rows})
-    print(table(rows, ["kernel_lanes", "fixed_scenario", "precision", "integrator", "triton_compile_s", "registers",
+    variants = itertools.product((int(x) for x in args.kernel_lanes.split(",")),
+                                 (False, True) if args.fixed_scenario else (False,),
+                                 args.precision.split(","), args.kernel_math.split(","))
+    for lanes, fixed, precision, math in variants:
+        rows.append(measure(precision, args.integrator, args.controller, args.arch, lanes, fixed,
+                            math))
+        print(rows[-1], flush=True)
+        write_record(name, {"env": environment(), "rows": rows})
+    print(table(rows, ["kernel_lanes", "fixed_scenario", "kernel_math", "precision", "integrator", "triton_compile_s", "registers",
                        "spill_store_bytes", "loop_instructions", "loop_local_memory_ops"]))
 
 

@@ -46,7 +46,8 @@ def measure(cfg: Config, controller: str, batch: int, repeats: int = 3) -> dict:
         from alssa_jax.native_rollout import lanes_for
         native_lanes = lanes_for(engine.dtype, rollouts=batch)
     return {"batch": batch, "backend": cfg.sim.backend, "executor": engine.cfg.sim.executor,
-            "kernel_lanes": cfg.sim.kernel_lanes, "native_lanes": native_lanes,
+            "kernel_lanes": cfg.sim.kernel_lanes, "kernel_math": cfg.sim.kernel_math,
+            "native_lanes": native_lanes,
             "precision": cfg.sim.precision, "unroll": cfg.sim.unroll,
             "horizon_s": cfg.sim.horizon, "compile_s": compile_s, "run_s": run_s,
             "arm_steps_per_s": steps / run_s, "us_per_step": 1e6 * run_s / cfg.sim.num_steps,
@@ -65,6 +66,8 @@ def main(argv=None) -> int:
                     help="sim.executor values for backends mjx and chain, e.g. scan,native")
     ap.add_argument("--kernel-lanes", default="1",
                     help="sim.kernel_lanes values to time with backend pallas, e.g. 1,8")
+    ap.add_argument("--kernel-math", default="fast",
+                    help="sim.kernel_math values to time with backend pallas, e.g. fast,accurate")
     ap.add_argument("--max-seconds", type=float, default=120.0,
                     help="skip larger batches once one run takes longer than this")
     ap.add_argument("--tag", default="")
@@ -83,14 +86,16 @@ def main(argv=None) -> int:
 
     lane_values, unrolls = ints("--kernel-lanes", args.kernel_lanes), ints("--unroll", args.unroll)
     batches = ints("--batches", args.batches)
-    combos = [(be, ex, lanes, p, u) for be in args.backends.split(",")
+    combos = [(be, ex, lanes, m, p, u) for be in args.backends.split(",")
               for ex in (["auto"] if be == "pallas" else args.executors.split(","))
               for lanes in (lane_values if be == "pallas" else [1])
+              for m in (args.kernel_math.split(",") if be == "pallas" else ["fast"])
               for p in args.precision.split(",") for u in unrolls]
     try:   # every bad value is named before any work (the config checks each)
         configs = [Config(sim=SimConfig(horizon=args.horizon, precision=prec, unroll=unroll,
-                                        backend=backend, executor=executor, kernel_lanes=lanes))
-                   for backend, executor, lanes, prec, unroll in combos]
+                                        backend=backend, executor=executor, kernel_lanes=lanes,
+                                        kernel_math=math))
+                   for backend, executor, lanes, math, prec, unroll in combos]
     except ConfigError as exc:
         ap.exit(2, f"{ap.prog}: {exc}\n")
     for cfg in configs:
@@ -100,7 +105,8 @@ def main(argv=None) -> int:
                 row = measure(cfg, args.controller, batch)
             except Exception as exc:  # out of memory, typically; larger batches are skipped
                 row = {"batch": batch, "backend": sim.backend, "executor": sim.executor,
-                       "kernel_lanes": sim.kernel_lanes, "precision": sim.precision, "unroll": sim.unroll,
+                       "kernel_lanes": sim.kernel_lanes, "kernel_math": sim.kernel_math,
+                       "precision": sim.precision, "unroll": sim.unroll,
                        "error": type(exc).__name__, "message": str(exc)[:300]}
             rows.append(row)
             print(row, flush=True)
@@ -108,7 +114,7 @@ def main(argv=None) -> int:
             if "error" in row or row["run_s"] > args.max_seconds:
                 break
     path = save()
-    print(table(rows, ["backend", "executor", "kernel_lanes", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
+    print(table(rows, ["backend", "executor", "kernel_lanes", "kernel_math", "batch", "precision", "unroll", "compile_s", "run_s", "arm_steps_per_s", "us_per_step"]))
     print(f"wrote {shown(path)}")
     return 0
 
