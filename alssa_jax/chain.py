@@ -218,8 +218,13 @@ def _hinge_trig(model: ChainModel, qs):
 def _dynamics_scalars(model: ChainModel, qs, vs, link6=None, trig=None):
     """(M as a 6x6 nested tuple, bias as a 6-tuple) from per-joint scalars qs, vs.
 
-    trig: the hinges' (cos, sin) where the caller has them (then qs is unused), else None.
+    Every quantity of body i is kept in body i's own frame (Featherstone's local coordinates), so
+    the body constants (CoM, inertia) enter as folded constants and a joint's rotation is the sparse
+    rotation about its axis: M(q) by composite rigid bodies, bias = C qdot + G by recursive
+    Newton-Euler with qddot = 0 (about half the arithmetic of the same algorithms in world
+    coordinates, which rotate every inertia each step).
 
+    trig: the hinges' (cos, sin) where the caller has them (then qs is unused), else None.
     link6: None (the model's constants) or link 6's (mass, com (3 scalars), inertia (6 scalars))
     as per-rollout values (payload.link_with_point_mass), in the body frame like ChainModel's.
     """
@@ -229,71 +234,80 @@ def _dynamics_scalars(model: ChainModel, qs, vs, link6=None, trig=None):
         mass[-1], ipos[-1], inertia[-1] = link6[0], tuple(link6[1]), tuple(link6[2])
     if trig is None:
         trig = _hinge_trig(model, qs)
-    # ---- forward kinematics (world frame)
-    R_prev, p_prev = _EYE3, _ZERO3
-    p, z, R, d, c, Iw = [], [], [], [], [], []
-    for i in range(n):
-        di = _matvec(R_prev, model.pos[i])            # p_i - p_{i-1}
-        pi = _vadd(p_prev, di)
-        Rq = _matmul(R_prev, model.rot[i])            # frame before the hinge rotation
-        zi = _matvec(Rq, model.axis[i])               # world joint axis
-        Ri = _matmul(Rq, _rot_axis_angle(model.axis[i], *trig[i]))
-        ci = _vadd(pi, _matvec(Ri, ipos[i]))
-        Iw.append(_rotate_sym(Ri, inertia[i]))
-        p.append(pi); z.append(zi); R.append(Ri); d.append(di); c.append(ci)
-        R_prev, p_prev = Ri, pi
+    # R[i]: body i's orientation in its parent's frame (the body's fixed rotation, then the hinge)
+    R = [_matmul(model.rot[i], _rot_axis_angle(model.axis[i], *trig[i])) for i in range(n)]
+    up = lambda i, v: _matvec(R[i], v)           # body i's coordinates -> its parent's
+    down = lambda i, v: _matTvec(R[i], v)        # parent's coordinates -> body i's
+    axis, pos = model.axis, model.pos
 
-    # ---- M(q): composite rigid bodies, spatial inertias about the world origin
-    # body: mass m, first moment h = m c, J = I_c + m (|c|^2 I - c c^T)
-    comp_m, comp_h, comp_J = [None] * n, [None] * n, [None] * n
-    acc_m, acc_h, acc_J = 0.0, _ZERO3, (0.0,) * 6
-    for i in reversed(range(n)):
-        mi, ci = mass[i], c[i]
-        cx, cy, cz = ci
-        cxx, cyy, czz = _mul(cx, cx), _mul(cy, cy), _mul(cz, cz)
-        par = (_add(cyy, czz), _add(cxx, czz), _add(cxx, cyy),
-               _neg(_mul(cx, cy)), _neg(_mul(cx, cz)), _neg(_mul(cy, cz)))
-        Ji = tuple(_add(a, _mul(mi, b)) for a, b in zip(Iw[i], par))
-        acc_m = _add(acc_m, mi)
-        acc_h = _vadd(acc_h, _vscale(mi, ci))
-        acc_J = tuple(_add(a, b) for a, b in zip(acc_J, Ji))
-        comp_m[i], comp_h[i], comp_J[i] = acc_m, acc_h, acc_J
-    v = [_cross(p[j], z[j]) for j in range(n)]        # linear part of the joint motion at the origin
-    M = [[None] * n for _ in range(n)]
-    for k in range(n):
-        h = comp_h[k]
-        H = _vadd(_symvec(comp_J[k], z[k]), _cross(h, v[k]))       # angular momentum about origin
-        L = _vadd(_vscale(comp_m[k], v[k]), _cross(z[k], h))       # linear momentum
-        for j in range(k + 1):
-            M[j][k] = _add(_dot(z[j], H), _dot(v[j], L))
-        M[k][k] = _add(M[k][k], model.armature[k])
-        for j in range(k):
-            M[k][j] = M[j][k]
-
-    # ---- bias = C qdot + G: recursive Newton-Euler, qddot = 0, base acceleration = -gravity
-    w_prev, al_prev, a_prev = _ZERO3, _ZERO3, tuple(-g for g in model.gravity)
+    # ---- bias: recursive Newton-Euler, qddot = 0, the base accelerating at -gravity
+    w_prev, dw_prev, a_prev = _ZERO3, _ZERO3, tuple(-g for g in model.gravity)
     F, N = [], []
     for i in range(n):
-        # origin acceleration of body i, carried along the rigid link from p_{i-1}
-        a_i = _vadd(a_prev, _vadd(_cross(al_prev, d[i]), _cross(w_prev, _cross(w_prev, d[i]))))
-        wz = _vscale(vs[i], z[i])
-        w_i = _vadd(w_prev, wz)
-        al_i = _vadd(al_prev, _cross(w_prev, wz))
-        r = _vsub(c[i], p[i])
-        a_c = _vadd(a_i, _vadd(_cross(al_i, r), _cross(w_i, _cross(w_i, r))))
+        # body i's origin, carried along the rigid link from the parent's origin (parent coords)
+        a_o = _vadd(a_prev, _vadd(_cross(dw_prev, pos[i]), _cross(w_prev, _cross(w_prev, pos[i]))))
+        w_p, dw_p, a_i = down(i, w_prev), down(i, dw_prev), down(i, a_o)
+        wz = _vscale(vs[i], axis[i])
+        w_i = _vadd(w_p, wz)
+        dw_i = _vadd(dw_p, _cross(w_p, wz))
+        c = ipos[i]
+        a_c = _vadd(a_i, _vadd(_cross(dw_i, c), _cross(w_i, _cross(w_i, c))))
         F.append(_vscale(mass[i], a_c))
-        N.append(_vadd(_symvec(Iw[i], al_i), _cross(w_i, _symvec(Iw[i], w_i))))
-        w_prev, al_prev, a_prev = w_i, al_i, a_i
-    f_next, n_next = _ZERO3, _ZERO3
+        N.append(_vadd(_symvec(inertia[i], dw_i), _cross(w_i, _symvec(inertia[i], w_i))))
+        w_prev, dw_prev, a_prev = w_i, dw_i, a_i
     bias = [None] * n
+    f_child, n_child = None, None                 # the child's force and moment, child coords
     for i in reversed(range(n)):
-        r = _vsub(c[i], p[i])
-        n_i = _vadd(_vadd(N[i], _cross(r, F[i])), n_next)
+        f_i, n_i = F[i], _vadd(N[i], _cross(ipos[i], F[i]))
+        if f_child is not None:
+            f_up, n_up = up(i + 1, f_child), up(i + 1, n_child)
+            f_i = _vadd(f_i, f_up)
+            n_i = _vadd(n_i, _vadd(n_up, _cross(pos[i + 1], f_up)))
+        bias[i] = _dot(axis[i], n_i)
+        f_child, n_child = f_i, n_i
+
+    # ---- M(q): composite rigid bodies. A composite is (mass m, first moment h = m com, rotational
+    # inertia J about the frame's origin), in the frame of its base body.
+    def own(i):
+        m, c = mass[i], ipos[i]
+        cx, cy, cz = c
+        par = (_add(_mul(cy, cy), _mul(cz, cz)), _add(_mul(cx, cx), _mul(cz, cz)),
+               _add(_mul(cx, cx), _mul(cy, cy)),
+               _neg(_mul(cx, cy)), _neg(_mul(cx, cz)), _neg(_mul(cy, cz)))
+        return m, _vscale(m, c), tuple(_add(a, _mul(m, b)) for a, b in zip(inertia[i], par))
+
+    def to_parent(i, comp):
+        """Composite in body i's frame -> the same bodies in its parent's frame (origin p_i)."""
+        m, h, J = comp
+        p = pos[i]
+        h_r, J_r = up(i, h), _rotate_sym(R[i], J)
+        ph = _dot(p, h_r)
+        pp = _dot(p, p)
+        shift = lambda a, b: _add(_mul(m, _sub(pp if a == b else 0.0, _mul(p[a], p[b]))),
+                                  _sub(_mul(2.0, ph) if a == b else 0.0,
+                                       _add(_mul(p[a], h_r[b]), _mul(h_r[a], p[b]))))
+        idx = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+        J_p = tuple(_add(J_r[k], shift(a, b)) for k, (a, b) in enumerate(idx))
+        return m, _vadd(h_r, _vscale(m, p)), J_p
+
+    comp = [None] * n
+    for i in reversed(range(n)):
+        m, h, J = own(i)
         if i + 1 < n:
-            n_i = _vadd(n_i, _cross(d[i + 1], f_next))
-        f_i = _vadd(F[i], f_next)
-        bias[i] = _dot(z[i], n_i)
-        f_next, n_next = f_i, n_i
+            mc, hc, Jc = to_parent(i + 1, comp[i + 1])
+            m, h, J = _add(m, mc), _vadd(h, hc), tuple(_add(a, b) for a, b in zip(J, Jc))
+        comp[i] = (m, h, J)
+    M = [[None] * n for _ in range(n)]
+    for j in range(n):
+        m, h, J = comp[j]
+        H = _symvec(J, axis[j])                   # angular momentum about the origin, unit rate
+        L = _cross(axis[j], h)                    # linear momentum
+        M[j][j] = _add(_dot(axis[j], H), model.armature[j])
+        for i in range(j - 1, -1, -1):            # the same momentum in each ancestor's frame
+            L_up = up(i + 1, L)
+            H = _vadd(up(i + 1, H), _cross(pos[i + 1], L_up))
+            L = L_up
+            M[i][j] = M[j][i] = _dot(axis[i], H)
     return M, bias
 
 
