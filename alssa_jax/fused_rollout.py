@@ -65,6 +65,7 @@ LANE_IN = 4 * LANE_WIDTH    # packed columns: gains (<= 6) at 0, q0 at 8, qdot0 
 LANE_OUT = 8 * LANE_WIDTH   # J at 0, diverged at 1; steady mean, steady max, variation, peak at 8, 16, 24, 32
 GAIN_ROWS = 8       # packed inputs with a fixed scenario: the gains only (<= 6), padded
 TAKES_FIXED_SCENARIO = True   # make_metrics_fn(..., fixed_scenario=): the scenario baked in as constants
+TAKES_FIELDS = True           # make_metrics_fn(..., fields=): only those metrics computed (the rest NaN)
 
 
 def per_joint_metrics(plant: Plant, controller: Controller, task: Task, gains,
@@ -110,15 +111,21 @@ def _fixed_scenario(fixed, joint, scalar):
                     **{f: scalar(float(getattr(fixed, f))) for f in SCALAR_FIELDS})
 
 
-def _body_metrics(plant, controller, task, gains, scenario, math):
+def _body_metrics(plant, controller, task, gains, scenario, math, fields=None):
     """per_joint_metrics, its float32 elementary functions evaluated as math = (sim.kernel_math,
-    native) says (kernel_math.kernel_body)."""
+    native) says (kernel_math.kernel_body); the fields not in `fields` (None: all) NaN, so that
+    Triton drops their running sums from the time loop (objective and diverged are always kept)."""
     body = lambda g, s: per_joint_metrics(plant, controller, task, g, s)
-    return kernel_body(body, math[0], native=math[1])(gains, scenario)
+    m = kernel_body(body, math[0], native=math[1])(gains, scenario)
+    if fields is None:
+        return m
+    nan = lambda x: jnp.full_like(x, jnp.nan)
+    return m._replace(**{f: jax.tree_util.tree_map(nan, getattr(m, f)) for f in m._fields
+                         if f not in fields and f not in ("objective", "diverged")})
 
 
 def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task, fixed=None,
-            math=("accurate", False)):
+            math=("accurate", False), fields=None):
     """One block of rollouts, the whole horizon (per_joint_metrics on the block's tile)."""
     row = lambda i: in_ref[i, :]
     num_gains = len(controller.gain_names)
@@ -131,7 +138,7 @@ def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task
     else:
         const = lambda v: jnp.full(in_ref.shape[1:], v, in_ref.dtype)
         scenario = _fixed_scenario(fixed, lambda v6: PerJoint(const(float(v)) for v in v6), const)
-    m = _body_metrics(plant, controller, task, gains, scenario, math)
+    m = _body_metrics(plant, controller, task, gains, scenario, math, fields)
     outputs = ([m.objective, *m.steady_mean_error, *m.steady_max_error, *m.torque_variation,
                 *m.peak_torque, jnp.where(m.diverged, 1.0, 0.0).astype(m.objective.dtype)])
     out = jnp.zeros(out_ref.shape, m.objective.dtype)
@@ -141,7 +148,7 @@ def _kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task
 
 
 def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task: Task,
-                  fixed=None, math=("accurate", False)):
+                  fixed=None, math=("accurate", False), fields=None):
     """One block of LANE_BLOCK rollouts (rows), the whole horizon, joints across the lanes."""
     w = LANE_WIDTH
     rows = out_ref.shape[0]
@@ -158,7 +165,7 @@ def _lanes_kernel(in_ref, out_ref, *, plant: Plant, controller: Controller, task
             return Lanes(tile)
         scenario = _fixed_scenario(fixed, joint,
                                    lambda v: jnp.full((rows, 1), v, in_ref.dtype))
-    m = _body_metrics(plant, controller, task, gains, scenario, math)
+    m = _body_metrics(plant, controller, task, gains, scenario, math, fields)
     out = jnp.zeros((rows, LANE_OUT // w, w), m.objective.dtype)
     head = _place(_place(jnp.zeros((rows, w), out.dtype), m.objective, 0, 1),
                   jnp.where(m.diverged, 1.0, 0.0).astype(out.dtype), 1, 1)
@@ -217,7 +224,8 @@ def _lanes_packing(gains, scenarios):
 
 
 def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, *, mesh=None,
-                    interpret: bool | None = None, fixed_scenario: Scenario | None = None):
+                    interpret: bool | None = None, fixed_scenario: Scenario | None = None,
+                    fields: tuple[str, ...] | None = None):
     """The batched metrics rollout of `controller` as one kernel launch.
 
     Returns fn(gains, scenarios) -> Metrics, with a gains pytree of (B,) leaves and a batched
@@ -229,7 +237,17 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     fixed_scenario: one rollout's Scenario of concrete values, the same for every rollout (a
     nominal search), baked into the kernel as constants: fn(gains, None). It reads only the
     gains then (6 or 1 memory operations instead of 24 or 4: a shorter Triton compile).
+    fields: the Metrics fields the caller reads (None: all); the others come back NaN, and their
+    running sums are not computed (a search that reads J and the peak torque: about 50 fewer
+    instructions a step). objective and diverged are always computed.
+    cfg.sim.kernel_math: how float32 exp, log, tanh, sin, cos and divisions are evaluated
+    (kernel_math.py; on the GPU the hardware approximations, in the interpreter their emulation;
+    None cfg: "accurate").
     """
+    unknown = sorted(set(fields or ()) - set(Metrics._fields))
+    if unknown:
+        raise ValueError(f"fused_rollout: unknown metrics fields {', '.join(unknown)}; allowed "
+                         f"{', '.join(Metrics._fields)}")
     if not plant.backend.per_joint:
         raise ConfigError(f"sim.executor = 'kernel' needs a dynamics backend with the per-joint "
                           f"layout (chain); sim.backend is {plant.backend.name!r}")
@@ -252,7 +270,8 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
 
     def call(packed):
         kernel = functools.partial(body, plant=plant, controller=controller, task=task,
-                                   fixed=fixed, math=math)
+                                   fixed=fixed, math=math,
+                                   fields=None if fields is None else tuple(fields))
         width = packed.shape[axis]
         out_shape = (out_w, width) if axis == 1 else (width, out_w)
         with warnings.catch_warnings():   # JAX 0.11 warns at every Triton lowering
@@ -291,16 +310,18 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     return fn
 
 
-def lower_for_gpu(engine, controller: str, batch: int = BLOCK, *, fixed_scenario: bool = False):
+def lower_for_gpu(engine, controller: str, batch: int = BLOCK, *, fixed_scenario: bool = False,
+                  fields: tuple[str, ...] | None = None):
     """The kernel rollout of `controller` (unit gains, default scenario) lowered for CUDA.
 
     Works on a host without a GPU: what a GPU build would compile (jax.stages.Lowered).
-    fixed_scenario: bake the config's scenario in (make_metrics_fn's fixed_scenario).
+    fixed_scenario: bake the config's scenario in (make_metrics_fn's fixed_scenario); fields:
+    make_metrics_fn's (a search's: objective.metric_fields).
     """
     with engine.precision(), abstract_gpu():
         fixed = engine.scenario() if fixed_scenario else None
         fn = make_metrics_fn(engine.plant, engine.controllers[controller], engine.task, engine.cfg,
-                             interpret=False, fixed_scenario=fixed)
+                             interpret=False, fixed_scenario=fixed, fields=fields)
         gains = engine.gains(controller, jnp.ones((batch, len(engine.controllers[controller].gain_names))))
         scenarios = None if fixed_scenario else jax.tree_util.tree_map(
             lambda x: jnp.broadcast_to(x, (batch, *x.shape)), engine.scenario())
@@ -308,4 +329,4 @@ def lower_for_gpu(engine, controller: str, batch: int = BLOCK, *, fixed_scenario
 
 
 __all__ = ["make_metrics_fn", "lower_for_gpu", "per_joint_metrics", "BLOCK", "LANE_BLOCK",
-           "TAKES_FIXED_SCENARIO"]
+           "TAKES_FIXED_SCENARIO", "TAKES_FIELDS"]

@@ -157,7 +157,20 @@ def scenario_batch(engine: Engine, table=None):
     return jax.tree_util.tree_map(np.asarray, batch)
 
 
-def scenario_metrics(engine: Engine, controller: str, scenarios=None, *, metrics=None) -> Callable:
+def metric_fields(weights: ObjectiveWeights) -> tuple[str, ...]:
+    """The Metrics fields `fitness` reads under these weights: J, the divergence flag, the peak
+    torque (the feasibility check, whatever limit a run is given) and each weighted term's."""
+    fields = ["objective", "diverged", "peak_torque"]
+    for weight, field in ((weights.torque_variation, "torque_variation"),
+                          (weights.steady_mean, "steady_mean_error"),
+                          (weights.steady_max, "steady_max_error")):
+        if weight:
+            fields.append(field)
+    return tuple(fields)
+
+
+def scenario_metrics(engine: Engine, controller: str, scenarios=None, *, metrics=None,
+                     fields: tuple[str, ...] | None = None) -> Callable:
     """flat gains (B, D) -> Metrics with leading axes (B, S): every candidate on every scenario
     of the batched `scenarios` (default `scenario_batch(engine)`), evaluated as ONE batch of
     B x S rollouts (candidate-major). Pure JAX, for compiled code. metrics: the batched rollout
@@ -168,7 +181,7 @@ def scenario_metrics(engine: Engine, controller: str, scenarios=None, *, metrics
     if metrics is None and s == 1 and engine.takes_fixed_scenario:
         # one scenario for every candidate (a nominal search): the kernel builds it in
         one = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], scenarios)
-        fixed = engine.metrics_fn(controller, fixed_scenario=one)
+        fixed = engine.metrics_fn(controller, fixed_scenario=one, fields=fields)
 
         def evaluate_fixed(flat_gains):
             b = flat_gains.shape[0]
@@ -176,7 +189,7 @@ def scenario_metrics(engine: Engine, controller: str, scenarios=None, *, metrics
             return jax.tree_util.tree_map(lambda x: x.reshape(b, 1, *x.shape[1:]), out)
 
         return evaluate_fixed
-    metrics = engine.metrics_fn(controller) if metrics is None else metrics
+    metrics = engine.metrics_fn(controller, fields=fields) if metrics is None else metrics
 
     def evaluate(flat_gains):
         b, d = flat_gains.shape
@@ -222,7 +235,7 @@ def search_objective(engine: Engine, controller: str, *, max_torque=None) -> Cal
     """The search's fitness: flat gains (B, D) -> (B,) (+inf where diverged), by cfg.objective
     over cfg.scenarios' batch (the paper's J on the nominal scenario by default); a pure JAX
     function for use inside compiled code. max_torque: override cfg.objective.max_torque."""
-    evaluate = scenario_metrics(engine, controller)
+    evaluate = scenario_metrics(engine, controller, fields=metric_fields(weights_of(engine.cfg)))
     fit = fitness_fn(engine.cfg)
     limit = max_torque_of(engine.cfg) if max_torque is None else max_torque
 

@@ -174,16 +174,22 @@ class Engine:
                 return jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), params)
             return ctrl.gains(jnp.asarray(params, self.dtype))
 
-    def metrics_fn(self, name: str, *, fixed_scenario: Scenario | None = None):
+    def metrics_fn(self, name: str, *, fixed_scenario: Scenario | None = None,
+                   fields: tuple[str, ...] | None = None):
         """Pure (gains batch, scenario batch) -> Metrics batch; not jitted. Trace it in this
         engine's precision. Built for the device mesh current now (`sharding.use_devices`).
         fixed_scenario (only where `takes_fixed_scenario`): one rollout's concrete Scenario for
-        every rollout, built in; the function is then called with scenarios None."""
+        every rollout, built in; the function is then called with scenarios None.
+        fields: the Metrics fields the caller reads (None: all). An executor that takes it (the
+        kernel: TAKES_FIELDS) computes only those and returns the others NaN; the others compute
+        every field (XLA drops what nobody reads)."""
         extra = {}
         if fixed_scenario is not None:
             if not self.takes_fixed_scenario:
                 raise ValueError(f"executor {self.cfg.sim.executor!r} takes no fixed_scenario")
             extra["fixed_scenario"] = fixed_scenario
+        if fields is not None and getattr(self.executor, "TAKES_FIELDS", False):
+            extra["fields"] = tuple(fields)
         return self.executor.make_metrics_fn(self.plant, self.controller(name), self.task,
                                              self.cfg, mesh=current_mesh(), **extra,
                                              **self._source_arg())

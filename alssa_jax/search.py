@@ -23,7 +23,8 @@ from . import optimizer as opt
 from .config import MAX_RUNS, MAX_SEED, Config
 from .registry import MIN_POPULATION, OPTIMIZER_NAMES
 from .rollout import Engine
-from .objective import fitness_fn, max_torque_of, scenario_metrics, search_bounds, search_objective
+from .objective import (fitness_fn, max_torque_of, metric_fields, scenario_metrics, search_bounds,
+                        search_objective, weights_of)
 from .refine import RefineResult, refine_gains
 from .sharding import current_mesh
 from .stats import iterations_to_within
@@ -173,7 +174,8 @@ def make_search(engine: Engine, controller: str, optimizer: str,
     after the iteration during which it was set.
     """
     strategy = opt.get_strategy(optimizer)
-    evaluate = _one_batch_under_vmap(jax.jit(scenario_metrics(engine, controller)))
+    fields = metric_fields(weights_of(engine.cfg))
+    evaluate = _one_batch_under_vmap(jax.jit(scenario_metrics(engine, controller, fields=fields)))
     fit = fitness_fn(engine.cfg)
     log_space = engine.cfg.search.log_space
 

@@ -3,7 +3,7 @@
     pip install triton==3.5.0          # its compiler, ptxas and cuobjdump; no GPU needed
     python benchmarks/kernel_sass.py [--precision float32,float64] [--integrator euler]
         [--controller alssa_rbftsm] [--arch 90] [--kernel-lanes 1,8] [--tag lanes]
-        [--fixed-scenario] [--kernel-math fast,accurate]
+        [--fixed-scenario] [--kernel-math fast,accurate] [--search-fields]
 
 Lowers the kernel for CUDA (as the GPU run would), compiles its Triton IR with the pip Triton for
 sm_<arch>, and reports per precision and kernel variant (sim.kernel_lanes: 1 = a rollout a thread,
@@ -29,6 +29,7 @@ from pathlib import Path
 import alssa_jax  # noqa: E402,F401  (XLA flags before JAX starts)
 from alssa_jax.config import Config, SimConfig  # noqa: E402
 from alssa_jax.fused_rollout import lower_for_gpu  # noqa: E402
+from alssa_jax.objective import ObjectiveWeights, metric_fields  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
 from _common import environment, table, write_record  # noqa: E402
@@ -36,7 +37,7 @@ from _gpu_target import sass_loop_profile  # noqa: E402
 
 
 def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1,
-                fixed: bool = False, math: str = "fast") -> str:
+                fixed: bool = False, math: str = "fast", fields=None) -> str:
     """The kernel's Triton IR (text) as JAX lowers it for CUDA."""
     from jax._src.pallas.triton import pallas_call_registration as registration
 
@@ -52,7 +53,7 @@ def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1
     try:
         cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
                                    integrator=integrator, kernel_lanes=lanes, kernel_math=math))
-        lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed)
+        lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed, fields=fields)
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower
     (text,) = captured
@@ -60,7 +61,7 @@ def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1
 
 
 def measure(precision: str, integrator: str, controller: str, arch: int, lanes: int = 1,
-            fixed: bool = False, math: str = "fast") -> dict:
+            fixed: bool = False, math: str = "fast", search: bool = False) -> dict:
     import triton
     from triton.backends.compiler import GPUTarget
 
@@ -69,7 +70,8 @@ def measure(precision: str, integrator: str, controller: str, arch: int, lanes: 
         previous_cache = os.environ.get("TRITON_CACHE_DIR")
         os.environ["TRITON_CACHE_DIR"] = tmp        # time a cold compile, as on a fresh GPU host
         src = Path(tmp) / "kernel.ttir"
-        src.write_text(kernel_ttir(precision, integrator, controller, lanes, fixed, math))
+        fields = metric_fields(ObjectiveWeights()) if search else None
+        src.write_text(kernel_ttir(precision, integrator, controller, lanes, fixed, math, fields))
         t0 = time.perf_counter()
         try:
             kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
@@ -90,6 +92,7 @@ def measure(precision: str, integrator: str, controller: str, arch: int, lanes: 
     num = lambda pattern: int(re.search(pattern, info).group(1))
     return {"precision": precision, "integrator": integrator, "controller": controller,
             "kernel_lanes": lanes, "fixed_scenario": fixed, "kernel_math": math,
+            "fields": "search" if search else "all",
             "arch": f"sm_{arch}", "triton": triton.__version__,
             "triton_compile_s": round(compile_s, 1), "registers": num(r"Used (\d+) registers"),
             "spill_store_bytes": num(r"(\d+) bytes spill stores"),
@@ -104,6 +107,9 @@ def main() -> None:
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--kernel-lanes", default="1", help="sim.kernel_lanes values, e.g. 1,8")
     ap.add_argument("--kernel-math", default="fast", help="sim.kernel_math values, e.g. fast,accurate")
+    ap.add_argument("--search-fields", action="store_true",
+                    help="also the kernels computing only what the paper's search reads "
+                         "(objective.metric_fields: J, divergence, peak torque)")
     ap.add_argument("--tag", default="", help="record name suffix: kernel-sass-<tag>")
     ap.add_argument("--fixed-scenario", action="store_true",
                     help="also the kernels with the scenario built in (a nominal search's)")
@@ -116,13 +122,14 @@ def main() -> None:
     name = "kernel-sass" + (f"-{args.tag}" if args.tag else "")
     variants = itertools.product((int(x) for x in args.kernel_lanes.split(",")),
                                  (False, True) if args.fixed_scenario else (False,),
-                                 args.precision.split(","), args.kernel_math.split(","))
-    for lanes, fixed, precision, math in variants:
+                                 args.precision.split(","), args.kernel_math.split(","),
+                                 (False, True) if args.search_fields else (False,))
+    for lanes, fixed, precision, math, search in variants:
         rows.append(measure(precision, args.integrator, args.controller, args.arch, lanes, fixed,
-                            math))
+                            math, search))
         print(rows[-1], flush=True)
         write_record(name, {"env": environment(), "rows": rows})
-    print(table(rows, ["kernel_lanes", "fixed_scenario", "kernel_math", "precision", "integrator", "triton_compile_s", "registers",
+    print(table(rows, ["kernel_lanes", "fixed_scenario", "kernel_math", "fields", "precision", "integrator", "triton_compile_s", "registers",
                        "spill_store_bytes", "loop_instructions", "loop_local_memory_ops"]))
 
 

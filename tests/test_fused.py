@@ -173,3 +173,30 @@ def test_fixed_scenario_kernel_lowers_to_triton(lanes):
     engine = get_engine(_cfg("pallas", "float32", horizon=0.01, lanes=lanes))
     text = lower_for_gpu(engine, "alssa_rbftsm", batch=30, fixed_scenario=True).as_text()
     assert "__gpu$xla.gpu.triton" in text
+
+
+@pytest.mark.parametrize("lanes", [1, 8])
+def test_kernel_fields_compute_only_what_is_read(lanes):
+    """fields (a search's: J, divergence, peak torque): the same values as the full kernel for
+    those, NaN for the rest (their sums are not computed); an unknown field is named."""
+    from alssa_jax.fused_rollout import make_metrics_fn
+    from alssa_jax.objective import ObjectiveWeights, metric_fields
+
+    engine = get_engine(_cfg("pallas", lanes=lanes, horizon=0.05))
+    name = "alssa_rbftsm"
+    g = _gains(name, _cfg("chain"), 5)
+    fields = metric_fields(ObjectiveWeights())
+    assert fields == ("objective", "diverged", "peak_torque")
+    with engine.precision():
+        gains = engine.gains(name, g)
+        scen = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (5, *np.shape(x))), engine.scenario())
+        args = (engine.plant, engine.controllers[name], engine.task, engine.cfg)
+        full = jax.jit(make_metrics_fn(*args))(gains, scen)
+        part = jax.jit(make_metrics_fn(*args, fields=fields))(gains, scen)
+        with pytest.raises(ValueError, match="unknown metrics fields torque"):
+            make_metrics_fn(*args, fields=("objective", "torque"))
+    np.testing.assert_allclose(part.objective, full.objective, rtol=1e-12)   # another program:
+    np.testing.assert_allclose(part.peak_torque, full.peak_torque, rtol=1e-12)  # its rounding
+    np.testing.assert_array_equal(part.diverged, full.diverged)
+    assert np.all(np.isnan(np.asarray(part.torque_variation)))
+    assert np.all(np.isnan(np.asarray(part.steady_mean_error)))
