@@ -57,8 +57,8 @@ def closed_loop_step(plant: Plant, controller: Controller, task: Task, gains, sc
     q_ref, qvel_ref, qacc_ref = (broadcast_joints(x, state.q) for x in reference_scalars(task, t))
     params = rollout_params(plant, scenario)
     dyn = dynamics(plant, state.q, state.qvel, params.link6)
-    obs = Observation(state.q, state.qvel, q_ref, qvel_ref, qacc_ref,
-                      scenario.model_scale * dyn.mass, scenario.model_scale * dyn.bias)
+    obs = Observation(state.q, state.qvel, q_ref, qvel_ref, qacc_ref, dyn.mass, dyn.bias,
+                      per_rollout(scenario.model_scale, state.q))
     tau, ctrl = controller.step(gains, state.ctrl, obs, t)
     q, qvel = advance(plant, params, state.q, state.qvel, dyn, tau, t)
     thr = task.divergence_threshold

@@ -28,8 +28,9 @@ class Observation(NamedTuple):
     q_ref: Any       # (..., 6) q_d
     qvel_ref: Any    # (..., 6) qdot_d
     qacc_ref: Any    # (..., 6) qddot_d
-    mass: Any        # (..., 6, 6) nominal M0(q)
-    bias: Any        # (..., 6) nominal C0 qdot + G0
+    mass: Any        # (..., 6, 6) the model's M(q); the nominal M0 = model_scale * mass
+    bias: Any        # (..., 6) the model's C qdot + G; the nominal C0 qdot + G0 = model_scale * bias
+    model_scale: Any  # (...) the nominal model's scale (SPEC: 0.8), per rollout
 
 
 class TSMGains(NamedTuple):
@@ -163,15 +164,16 @@ def _tsm_controller(name: str, cfg: TSMConfig, dt: float, reaching: Callable) ->
         e, edot = obs.q - obs.q_ref, obs.qvel - obs.qvel_ref
         pow_lam, pow_lam1 = _powers(xp.abs(e), cfg.lam, cfg.lam - 1.0)   # one log for both
         s = _surface(gains.alpha, gains.beta, e, edot, pow_lam)                 # eq. 6
-        # eq. 8: nominal equivalent control
-        u_eq = (matvec(obs.mass, obs.qacc_ref - (gains.alpha * edot
-                                                  + gains.beta * cfg.lam * pow_lam1 * edot))
-                + obs.bias)
-        u_sw = matvec(obs.mass, reaching(gains, s, cfg.a1, cfg.a2))    # eq. 13
+        # eq. 8's nominal equivalent control less eq. 13's switching control, both M0 times an
+        # acceleration: u_eq - u_sw = M0 (qacc_d - alpha edot - beta lam |e|^(lam-1) edot
+        # - reaching) + C0 qdot + G0, one product with M (M0 = model_scale M)
+        accel = (obs.qacc_ref - (gains.alpha * edot + gains.beta * cfg.lam * pow_lam1 * edot)
+                 - reaching(gains, s, cfg.a1, cfg.a2))
+        u = obs.model_scale * (matvec(obs.mass, accel) + obs.bias)
         h = rbf_features(concat(e, edot), cfg.rbf_centres, cfg.rbf_width)
         f_hat = rbf_output(state.weights, h)                            # eq. 16, W_hat before update
         v = cfg.eps_n * switching_sign(s)                               # eq. 21
-        tau = u_eq - u_sw + f_hat - v                                   # eq. 22
+        tau = u + f_hat - v                                             # eq. 22
         weights = rbf_update(state.weights, h, s, cfg.gamma, dt, cfg.adaptation_sign)
         return tau, RBFState(weights)
 
@@ -200,7 +202,7 @@ def _gftsm_controller(cfg: GFTSMConfig) -> Controller:
         (reach,) = _powers(xp.abs(s), r_reach)
         s_dot = -gains.phi * s - gains.gamma * reach * switching_sign(s)
         accel = obs.qacc_ref - gains.alpha * edot - gains.beta * r_surface * guarded * edot + s_dot
-        return matvec(obs.mass, accel) + obs.bias, state
+        return obs.model_scale * (matvec(obs.mass, accel) + obs.bias), state
 
     return Controller("gftsm", GAIN_NAMES["gftsm"], GFTSMGains, init, step, surface)
 

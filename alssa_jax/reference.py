@@ -71,7 +71,7 @@ def reference_rollout(cfg: Config, controller: str, params=None, *, batch: int =
             q[b] = d.qpos
             qvel[b] = d.qvel
         q_ref, qvel_ref, qacc_ref = (x * np.ones(6) for x in reference_scalars(task, np.float64(t)))
-        obs = Observation(q, qvel, q_ref, qvel_ref, qacc_ref, scale * mass, scale * bias)
+        obs = Observation(q, qvel, q_ref, qvel_ref, qacc_ref, mass, bias, scale)
         tau, state = ctrl.step(gains, state, obs, t)
         applied = applied_force(params, qvel, tau, np.float64(t))
         for b, d in enumerate(datas):
