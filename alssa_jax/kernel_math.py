@@ -1,10 +1,11 @@
 """How the one-kernel rollout evaluates float32 elementary functions (`sim.kernel_math`).
 
-A float32 step of the kernel spent about a third of its GPU instructions inside libdevice's
-accurate functions: per call about 9 SASS instructions for exp, 25 for log, 20 for tanh, 8 for a
-division, and for sin and cos some 25 executed of 80 in the code (the rare-argument path included),
-against 1 or 2 for the GPU's hardware approximations (`benchmarks/kernel_math_sass.py`). A step
-calls 43 exp, 12 log, 12 tanh, 15 sin or cos and 20 divisions.
+A float32 step of the kernel spent nearly half of its GPU instructions inside libdevice's
+accurate functions. Per call that is 9 SASS instructions for exp, 26 for log, 22 for tanh, 9 for a
+division, and 80 for sin or cos (their rare-argument path included), against 2 to 5 for the GPU's
+hardware approximations (sm_90, pip Triton: `benchmarks/kernel_math_sass.py`). A step calls 43
+exp, 12 log, 12 tanh, 15 sin or cos and 20 divisions. Its step loop went from 5 217 instructions
+to 2 911 (`benchmarks/README.md`).
 
 `fast_math(fn, native=...)` runs fn with each float32 one of those replaced; the laws stay
 written once (controllers.py, chain.py, plant.py): what changes is how the kernel evaluates the
