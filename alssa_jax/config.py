@@ -208,7 +208,7 @@ class SimConfig:
                                        # path of this host (auto.py), resolved when an engine is built
     disable_constraints: bool = True   # contacts, joint limits and the solver off
     divergence_threshold: float = 1e3  # |q| or |qdot| beyond this (rad, rad/s) counts as diverged
-    unroll: int = 1                    # lax.scan unroll of the time loop
+    unroll: int = 1                    # time steps a loop iteration (lax.scan unroll; the kernel writes them out)
     kernel_lanes: int = 1              # registry.KERNEL_LANES: GPU threads per rollout of executor
                                        # "kernel": 1 (a rollout a thread) or 8 (a joint a thread)
     kernel_math: str = "fast"          # registry.KERNEL_MATH: the kernel's float32 exp, log, tanh,

@@ -79,7 +79,18 @@ def per_joint_metrics(plant: Plant, controller: Controller, task: Task, gains,
     """
     step = functools.partial(metrics_step, plant, controller, task, gains, scenario)
     carry = (initial_state(controller, scenario), zero_sums(scenario.initial_position))
-    state, sums = jax.lax.fori_loop(0, task.num_steps, lambda k, c: step(c, k), carry)
+    u = max(1, min(task.unroll, task.num_steps))   # sim.unroll steps a loop iteration (Pallas'
+    loops = task.num_steps // u                    # Triton lowering has no scan unroll)
+
+    def body(i, c):
+        for j in range(u):
+            c = step(c, i * u + j)
+        return c
+
+    carry = jax.lax.fori_loop(0, loops, body, carry)
+    for k in range(loops * u, task.num_steps):     # the remainder, < u steps
+        carry = step(carry, jnp.int32(k))
+    state, sums = carry
     return finish(sums, state.diverged, task.num_steps, task.steady_start)
 
 

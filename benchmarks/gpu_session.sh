@@ -4,7 +4,7 @@
 # Stages run in the order of the open goals they answer, each time-boxed so the call ends inside
 # its limit; everything lands in $OUT/gpu_session.tgz after each stage (benchmarks/results/*.json,
 # runs/paper-gpu-{1,2}/, runs/robust-gpu/, runs_gpu.log). BUDGET=N scales the deadlines to an N s call.
-# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3m 3b 4 5 6 7 3c; default all, in that order): a second
+# STAGES="4 5 6" runs only those stages (1f 1 1l 1k 1t 2 3 3m 3u 3b 4 5 6 7 3c; default all, in that order): a second
 # call on the warm machine takes what the first did not reach.
 set -u
 START=$(date +%s)
@@ -14,7 +14,7 @@ BUDGET=${BUDGET:-540}
 # seconds left before the stage deadline D (seconds from the start of a 540 s call), at least 5
 left() { local t=$(( ${1} * BUDGET / 540 - ($(date +%s) - START) )); echo $(( t > 5 ? t : 5 )); }
 rem() { echo $(( BUDGET - ($(date +%s) - START) - 5 )); }
-STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3m 3b 4 5 6 7 3c}
+STAGES=${STAGES:-1f 1 1l 1k 1t 2 3 3m 3u 3b 4 5 6 7 3c}
 want() { [[ " $STAGES " == *" $1 "* ]]; }
 wall() { python3 -c "import time; print(round(time.time() - $1, 1))"; }
 source benchmarks/device_setup.sh || exit 1
@@ -171,6 +171,14 @@ timeout $(left 490) python3 benchmarks/rollouts.py --horizon 1.0 --batches 30,65
 save
 timeout $(left 505) python3 benchmarks/peers.py --horizon 1.0 --batch 960 --methods c,jax \
   --backends chain --executors kernel --precisions float32 --threads 0 --tag cpeer-b960-kernel-fast 2>&1 | tail -4 | tee -a runs_gpu.log
+save
+fi
+# 3u. the kernel at batch 65 536 with sim.unroll = 2 (two time steps a loop iteration, written out:
+#     Pallas' Triton lowering has no scan unroll) against 1, side by side: whether steps overlap
+#     (pip Triton for sm_90: 1 921 instructions a step against 1 908, its compile 7x as long)
+if want 3u; then
+timeout $(left 500) python3 benchmarks/rollouts.py --horizon 1.0 --batches 65536 \
+  --precision float32 --backends pallas --kernel-lanes 1 --unroll 1,2 --tag gpu-pallas-unroll 2>&1 | tail -4 | tee -a runs_gpu.log
 save
 fi
 # 3b. the paper's protocol with the multi-lane kernel (second run: the cache is warm for the rest)

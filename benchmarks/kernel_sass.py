@@ -37,7 +37,7 @@ from _gpu_target import sass_loop_profile  # noqa: E402
 
 
 def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1,
-                fixed: bool = False, math: str = "fast", fields=None) -> str:
+                fixed: bool = False, math: str = "fast", fields=None, unroll: int = 1) -> str:
     """The kernel's Triton IR (text) as JAX lowers it for CUDA."""
     from jax._src.pallas.triton import pallas_call_registration as registration
 
@@ -52,7 +52,8 @@ def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1
     registration.lowering.lower_jaxpr_to_triton_module = capture
     try:
         cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
-                                   integrator=integrator, kernel_lanes=lanes, kernel_math=math))
+                                   integrator=integrator, kernel_lanes=lanes, kernel_math=math,
+                                   unroll=unroll))
         lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed, fields=fields)
     finally:
         registration.lowering.lower_jaxpr_to_triton_module = lower

@@ -200,3 +200,13 @@ def test_kernel_fields_compute_only_what_is_read(lanes):
     np.testing.assert_array_equal(part.diverged, full.diverged)
     assert np.all(np.isnan(np.asarray(part.torque_variation)))
     assert np.all(np.isnan(np.asarray(part.steady_mean_error)))
+
+
+def test_kernel_unroll_runs_the_same_steps():
+    """sim.unroll steps a loop iteration in the kernel too (written out: Pallas' Triton lowering
+    has no scan unroll), the remainder after the loop: 11 steps at unroll 2 equal unroll 1."""
+    g = _gains("gftsm", _cfg("chain"), 3)
+    one = get_engine(_cfg("pallas", horizon=0.011)).evaluate("gftsm", g)
+    cfg = _cfg("pallas", horizon=0.011)
+    two = get_engine(dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, unroll=2))).evaluate("gftsm", g)
+    assert_metrics_close(one, two, rtol=1e-11, atol=1e-15)   # another program: its rounding
