@@ -180,3 +180,56 @@ def kernel_summary(kernels: list[dict] | None) -> dict:
                        loop_instructions=k["loop_instructions"],
                        loop_local_memory_ops=k["loop_local_memory_ops"], loop_opcodes=k["loop_opcodes"])
     return summary
+
+
+def triton_ir_of(lower) -> str:
+    """The Triton IR (text) of the one Pallas kernel that `lower()` lowers for CUDA."""
+    from jax._src.pallas.triton import pallas_call_registration as registration
+
+    captured = []
+    original = registration.lowering.lower_jaxpr_to_triton_module
+
+    def capture(*args, **kwargs):
+        result = original(*args, **kwargs)
+        captured.append(result.module.operation.get_asm(enable_debug_info=False))
+        return result
+
+    registration.lowering.lower_jaxpr_to_triton_module = capture
+    try:
+        lower()
+    finally:
+        registration.lowering.lower_jaxpr_to_triton_module = original
+    (text,) = captured
+    return text
+
+
+def triton_compile(ttir: str, arch: int = 90) -> dict:
+    """Triton IR compiled by the pip Triton for sm_<arch> on a fresh cache (a cold compile, as on
+    a fresh GPU host): {"compile_s", "ptxas" (ptxas -v's report), "sass" (cuobjdump -sass)}."""
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    bin_dir = Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
+    with tempfile.TemporaryDirectory() as tmp:
+        previous_cache = os.environ.get("TRITON_CACHE_DIR")
+        os.environ["TRITON_CACHE_DIR"] = tmp
+        src = Path(tmp) / "kernel.ttir"
+        src.write_text(ttir)
+        t0 = time.perf_counter()
+        try:
+            kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
+                                    options=dict(num_warps=1, num_stages=1))
+        finally:
+            os.environ.pop("TRITON_CACHE_DIR")
+            if previous_cache is not None:
+                os.environ["TRITON_CACHE_DIR"] = previous_cache
+        compile_s = time.perf_counter() - t0
+        ptx, cubin = Path(tmp) / "k.ptx", Path(tmp) / "k.cubin"
+        ptx.write_text(kernel.asm["ptx"])
+        cubin.write_bytes(kernel.asm["cubin"])
+        info = subprocess.run([str(bin_dir / "ptxas"), "-v", f"--gpu-name=sm_{arch}a", str(ptx),
+                               "-o", str(Path(tmp) / "v.cubin")],
+                              capture_output=True, text=True, check=True).stderr
+        sass = subprocess.run([str(bin_dir / "cuobjdump"), "-sass", str(cubin)],
+                              capture_output=True, text=True, check=True).stdout
+    return {"compile_s": compile_s, "ptxas": info, "sass": sass, "triton": triton.__version__}

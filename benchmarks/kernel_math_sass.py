@@ -14,12 +14,8 @@ benchmarks/results/kernel-math-sass-<platform>.json.
 from __future__ import annotations
 
 import argparse
-import os
 import re
-import subprocess
 import sys
-import tempfile
-from pathlib import Path
 
 import alssa_jax  # noqa: F401  (XLA flags before JAX starts)
 import jax
@@ -31,6 +27,7 @@ from alssa_jax._platform import abstract_gpu
 from alssa_jax.kernel_math import fast_math
 
 from _common import environment, table, write_record
+from _gpu_target import triton_compile, triton_ir_of
 
 FUNCTIONS = {   # name -> f(x), x in (-1, 1) after the chain's affine step
     "identity": lambda x: x,
@@ -45,54 +42,22 @@ FUNCTIONS = {   # name -> f(x), x in (-1, 1) after the chain's affine step
 
 
 def kernel_ttir(f, repeat: int) -> str:
-    from jax._src.pallas.triton import pallas_call_registration as registration
-
     def kernel(x_ref, o_ref):
         x = x_ref[...]
         for _ in range(repeat):
             x = f(x) * 0.5 + 0.25
         o_ref[...] = x
 
-    captured = []
-    lower = registration.lowering.lower_jaxpr_to_triton_module
-
-    def capture(*args, **kwargs):
-        result = lower(*args, **kwargs)
-        captured.append(result.module.operation.get_asm(enable_debug_info=False))
-        return result
-
-    registration.lowering.lower_jaxpr_to_triton_module = capture
-    try:
+    def lower():
         with abstract_gpu():
             fn = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((32,), jnp.float32),
                                 compiler_params=pl_triton.CompilerParams(num_warps=1, num_stages=1))
             jax.jit(fn).trace(jnp.ones(32, jnp.float32)).lower(lowering_platforms=("cuda",))
-    finally:
-        registration.lowering.lower_jaxpr_to_triton_module = lower
-    return captured[0]
+    return triton_ir_of(lower)
 
 
 def sass_instructions(ttir: str, arch: int) -> int:
-    import triton
-    from triton.backends.compiler import GPUTarget
-
-    cuobjdump = Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "cuobjdump"
-    with tempfile.TemporaryDirectory() as tmp:
-        previous = os.environ.get("TRITON_CACHE_DIR")
-        os.environ["TRITON_CACHE_DIR"] = tmp
-        try:
-            src = Path(tmp) / "k.ttir"
-            src.write_text(ttir)
-            compiled = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
-                                      options=dict(num_warps=1, num_stages=1))
-        finally:
-            os.environ.pop("TRITON_CACHE_DIR")
-            if previous is not None:
-                os.environ["TRITON_CACHE_DIR"] = previous
-        cubin = Path(tmp) / "k.cubin"
-        cubin.write_bytes(compiled.asm["cubin"])
-        sass = subprocess.run([str(cuobjdump), "-sass", str(cubin)], capture_output=True,
-                              text=True, check=True).stdout
+    sass = triton_compile(ttir, arch)["sass"]
     return len(re.findall(r"/\*[0-9a-f]{4,}\*/\s+[^;]*;", sass))
 
 

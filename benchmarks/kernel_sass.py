@@ -18,13 +18,8 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import os
 import re
-import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 import alssa_jax  # noqa: E402,F401  (XLA flags before JAX starts)
 from alssa_jax.config import Config, SimConfig  # noqa: E402
@@ -33,71 +28,32 @@ from alssa_jax.objective import ObjectiveWeights, metric_fields  # noqa: E402
 from alssa_jax.rollout import Engine  # noqa: E402
 
 from _common import environment, table, write_record  # noqa: E402
-from _gpu_target import sass_loop_profile  # noqa: E402
+from _gpu_target import sass_loop_profile, triton_compile, triton_ir_of  # noqa: E402
 
 
 def kernel_ttir(precision: str, integrator: str, controller: str, lanes: int = 1,
                 fixed: bool = False, math: str = "fast", fields=None, unroll: int = 1) -> str:
     """The kernel's Triton IR (text) as JAX lowers it for CUDA."""
-    from jax._src.pallas.triton import pallas_call_registration as registration
-
-    captured = []
-    lower = registration.lowering.lower_jaxpr_to_triton_module
-
-    def capture(*args, **kwargs):
-        result = lower(*args, **kwargs)
-        captured.append(result.module.operation.get_asm(enable_debug_info=False))
-        return result
-
-    registration.lowering.lower_jaxpr_to_triton_module = capture
-    try:
-        cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
-                                   integrator=integrator, kernel_lanes=lanes, kernel_math=math,
-                                   unroll=unroll))
-        lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed, fields=fields)
-    finally:
-        registration.lowering.lower_jaxpr_to_triton_module = lower
-    (text,) = captured
-    return text
+    cfg = Config(sim=SimConfig(horizon=10.0, backend="pallas", precision=precision,
+                               integrator=integrator, kernel_lanes=lanes, kernel_math=math,
+                               unroll=unroll))
+    return triton_ir_of(lambda: lower_for_gpu(Engine(cfg), controller, fixed_scenario=fixed,
+                                              fields=fields))
 
 
 def measure(precision: str, integrator: str, controller: str, arch: int, lanes: int = 1,
             fixed: bool = False, math: str = "fast", search: bool = False) -> dict:
-    import triton
-    from triton.backends.compiler import GPUTarget
-
-    bin_dir = Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
-    with tempfile.TemporaryDirectory() as tmp:
-        previous_cache = os.environ.get("TRITON_CACHE_DIR")
-        os.environ["TRITON_CACHE_DIR"] = tmp        # time a cold compile, as on a fresh GPU host
-        src = Path(tmp) / "kernel.ttir"
-        fields = metric_fields(ObjectiveWeights()) if search else None
-        src.write_text(kernel_ttir(precision, integrator, controller, lanes, fixed, math, fields))
-        t0 = time.perf_counter()
-        try:
-            kernel = triton.compile(str(src), target=GPUTarget("cuda", arch, 32),
-                                    options=dict(num_warps=1, num_stages=1))
-        finally:
-            os.environ.pop("TRITON_CACHE_DIR")
-            if previous_cache is not None:
-                os.environ["TRITON_CACHE_DIR"] = previous_cache
-        compile_s = time.perf_counter() - t0
-        ptx, cubin = Path(tmp) / "k.ptx", Path(tmp) / "k.cubin"
-        ptx.write_text(kernel.asm["ptx"])
-        cubin.write_bytes(kernel.asm["cubin"])
-        info = subprocess.run([str(bin_dir / "ptxas"), "-v", f"--gpu-name=sm_{arch}a", str(ptx),
-                               "-o", str(Path(tmp) / "v.cubin")],
-                              capture_output=True, text=True, check=True).stderr
-        sass = subprocess.run([str(bin_dir / "cuobjdump"), "-sass", str(cubin)],
-                              capture_output=True, text=True, check=True).stdout
-    num = lambda pattern: int(re.search(pattern, info).group(1))
+    fields = metric_fields(ObjectiveWeights()) if search else None
+    built = triton_compile(kernel_ttir(precision, integrator, controller, lanes, fixed, math,
+                                       fields), arch)
+    num = lambda pattern: int(re.search(pattern, built["ptxas"]).group(1))
     return {"precision": precision, "integrator": integrator, "controller": controller,
             "kernel_lanes": lanes, "fixed_scenario": fixed, "kernel_math": math,
             "fields": "search" if search else "all",
-            "arch": f"sm_{arch}", "triton": triton.__version__,
-            "triton_compile_s": round(compile_s, 1), "registers": num(r"Used (\d+) registers"),
+            "arch": f"sm_{arch}", "triton": built["triton"],
+            "triton_compile_s": round(built["compile_s"], 1), "registers": num(r"Used (\d+) registers"),
             "spill_store_bytes": num(r"(\d+) bytes spill stores"),
-            "spill_load_bytes": num(r"(\d+) bytes spill loads"), **sass_loop_profile(sass)}
+            "spill_load_bytes": num(r"(\d+) bytes spill loads"), **sass_loop_profile(built["sass"])}
 
 
 def main() -> None:
