@@ -4,8 +4,8 @@ Every executor runs these same functions: the scan executor below (`lax.scan` ov
 as the last array axis), the one-kernel executor (`fused_rollout.py`, the same step on
 `joints.PerJoint` vectors, or `joints.Lanes` tiles, inside a `fori_loop`), and the MuJoCo C peer (`reference.py`, the
 metric law on numpy). Samples are the states the controller sees, at t_k = k dt, k = 0 .. K-1.
-A rollout whose state goes non-finite or past `sim.divergence_threshold` is frozen at its
-initial state from then on and scores +inf.
+A rollout whose state goes non-finite or past `sim.divergence_threshold` has its joint state
+frozen at the initial one from then on and scores +inf (its controller state runs on, unobserved).
 
 Executor "scan" (registry.EXECUTORS): `make_metrics_fn(plant, controller, task, cfg)`.
 - `rollout_trajectory`: every sample (t, q, qdot, q_d, qdot_d, tau, e, s), for plots;
@@ -39,7 +39,7 @@ class LoopState(NamedTuple):
 
 
 def initial_state(controller: Controller, scenario: Scenario) -> LoopState:
-    """The state at t = 0 (also what a diverged rollout is frozen at)."""
+    """The state at t = 0 (its joint state is also what a diverged rollout is frozen at)."""
     q = scenario.initial_position
     return LoopState(q, scenario.initial_velocity, controller.init(q), false_like(q))
 
@@ -65,11 +65,14 @@ def closed_loop_step(plant: Plant, controller: Controller, task: Task, gains, sc
     ok = (joint_all(xp.abs(tau) < jnp.inf) & joint_all(xp.abs(q) < thr)
           & joint_all(xp.abs(qvel) < thr))
     diverged = state.diverged | ~ok
-    # Freeze a diverged rollout at a harmless state so NaN/Inf never feed later steps.
-    fresh = initial_state(controller, scenario)
-    nxt = LoopState(q, qvel, ctrl, diverged)
-    nxt = jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), fresh, nxt)
-    return nxt._replace(diverged=diverged), obs, tau
+    # Freeze a diverged rollout's joint state at its initial one, so that NaN/Inf never feed the
+    # dynamics of later steps. Its controller state runs on: nothing of a diverged rollout is
+    # observed (its metrics are +inf, its trajectory NaN), and leaving the 78 RBF weights
+    # unselected saves a step 4 % of the GPU kernel's instructions.
+    freeze = lambda fresh, x: jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, a, b), fresh, x)
+    nxt = LoopState(freeze(scenario.initial_position, q), freeze(scenario.initial_velocity, qvel),
+                    ctrl, diverged)
+    return nxt, obs, tau
 
 
 # -- SPEC 4's metrics as running sums ----------------------------------------------------------
