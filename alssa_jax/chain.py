@@ -36,8 +36,8 @@ import mujoco
 import numpy as np
 
 from ._platform import trace_platform
-from .joints import Lanes, PerJoint, fold_add, fold_mul, fold_neg, fold_sub, fold_sum, is_const
-from .payload import body_inertial, quat_to_mat
+from .joints import Lanes, PerJoint, fold_add, fold_mul, fold_sub, fold_sum, is_const
+from .payload import body_inertial, parallel_axis, quat_to_mat
 from .types import Dynamics, DynamicsBackend
 
 NBODY = 6
@@ -45,7 +45,7 @@ NBODY = 6
 # Scalar arithmetic with trace-time constant folding (joints.fold_*): a "scalar" is either a
 # Python float (a model constant, folded) or a jnp value (traced). Traced values are only ever
 # combined with Python floats, so they keep their own precision (float32 stays float32).
-_const, _mul, _add, _neg, _sub, _sum = is_const, fold_mul, fold_add, fold_neg, fold_sub, fold_sum
+_const, _mul, _add, _sub, _sum = is_const, fold_mul, fold_add, fold_sub, fold_sum
 
 
 def _dot(a, b):
@@ -54,10 +54,6 @@ def _dot(a, b):
 
 def _vadd(a, b):
     return tuple(_add(x, y) for x, y in zip(a, b))
-
-
-def _vsub(a, b):
-    return tuple(_sub(x, y) for x, y in zip(a, b))
 
 
 def _vscale(s, a):
@@ -120,7 +116,6 @@ def _rot_axis_angle(axis, c, s):
     return tuple(rows)
 
 
-_EYE3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 _ZERO3 = (0.0, 0.0, 0.0)
 
 
@@ -270,11 +265,7 @@ def _dynamics_scalars(model: ChainModel, qs, vs, link6=None, trig=None):
     # inertia J about the frame's origin), in the frame of its base body.
     def own(i):
         m, c = mass[i], ipos[i]
-        cx, cy, cz = c
-        par = (_add(_mul(cy, cy), _mul(cz, cz)), _add(_mul(cx, cx), _mul(cz, cz)),
-               _add(_mul(cx, cx), _mul(cy, cy)),
-               _neg(_mul(cx, cy)), _neg(_mul(cx, cz)), _neg(_mul(cy, cz)))
-        return m, _vscale(m, c), tuple(_add(a, _mul(m, b)) for a, b in zip(inertia[i], par))
+        return m, _vscale(m, c), tuple(_add(a, b) for a, b in zip(inertia[i], parallel_axis(m, c)))
 
     def to_parent(i, comp):
         """Composite in body i's frame -> the same bodies in its parent's frame (origin p_i)."""
@@ -282,12 +273,12 @@ def _dynamics_scalars(model: ChainModel, qs, vs, link6=None, trig=None):
         p = pos[i]
         h_r, J_r = up(i, h), _rotate_sym(R[i], J)
         ph = _dot(p, h_r)
-        pp = _dot(p, p)
-        shift = lambda a, b: _add(_mul(m, _sub(pp if a == b else 0.0, _mul(p[a], p[b]))),
-                                  _sub(_mul(2.0, ph) if a == b else 0.0,
-                                       _add(_mul(p[a], h_r[b]), _mul(h_r[a], p[b]))))
+        # J about the parent's origin: + m (|p|^2 I - p p^T) + 2 (p . h) I - (p h^T + h p^T)
+        moment = lambda a, b: _sub(_mul(2.0, ph) if a == b else 0.0,
+                                   _add(_mul(p[a], h_r[b]), _mul(h_r[a], p[b])))
         idx = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-        J_p = tuple(_add(J_r[k], shift(a, b)) for k, (a, b) in enumerate(idx))
+        J_p = tuple(_add(J_r[k], _add(mass_term, moment(a, b)))
+                    for k, ((a, b), mass_term) in enumerate(zip(idx, parallel_axis(m, p))))
         return m, _vadd(h_r, _vscale(m, p)), J_p
 
     comp = [None] * n

@@ -255,6 +255,7 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
     (kernel_math.py; on the GPU the hardware approximations, in the interpreter their emulation;
     None cfg: "accurate").
     """
+    fields = None if fields is None else tuple(fields)
     unknown = sorted(set(fields or ()) - set(Metrics._fields))
     if unknown:
         raise ValueError(f"fused_rollout: unknown metrics fields {', '.join(unknown)}; allowed "
@@ -281,8 +282,7 @@ def make_metrics_fn(plant: Plant, controller: Controller, task: Task, cfg=None, 
 
     def call(packed):
         kernel = functools.partial(body, plant=plant, controller=controller, task=task,
-                                   fixed=fixed, math=math,
-                                   fields=None if fields is None else tuple(fields))
+                                   fixed=fixed, math=math, fields=fields)
         width = packed.shape[axis]
         out_shape = (out_w, width) if axis == 1 else (width, out_w)
         with warnings.catch_warnings():   # JAX 0.11 warns at every Triton lowering

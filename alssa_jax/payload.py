@@ -53,8 +53,9 @@ def body_inertial(m: mujoco.MjModel, body: int) -> tuple:
     return float(m.body_mass[body]), tuple(float(x) for x in ipos), tuple(float(x) for x in six)
 
 
-def _parallel(mass, r):
-    """mass S(r) as (xx, yy, zz, xy, xz, yz), on scalars (constants folded)."""
+def parallel_axis(mass, r):
+    """mass (|r|^2 I - r r^T) as (xx, yy, zz, xy, xz, yz): a point mass's inertia about a point r
+    away (the parallel-axis term), on scalars (constants folded)."""
     x, y, z = r
     sq = lambda a, b: fold_add(fold_mul(a, a), fold_mul(b, b))
     return (fold_mul(mass, sq(y, z)), fold_mul(mass, sq(x, z)), fold_mul(mass, sq(x, y)),
@@ -74,8 +75,8 @@ def link_with_point_mass(link, payload_mass, payload_pos, payload_inertia=None) 
     total = fold_add(mass, payload_mass)
     share = payload_mass / total
     com_new = tuple(fold_add(c, fold_mul(share, fold_sub(p, c))) for c, p in zip(com, payload_pos))
-    own = _parallel(mass, tuple(fold_sub(c, cn) for c, cn in zip(com, com_new)))
-    load = _parallel(payload_mass, tuple(fold_sub(p, cn) for p, cn in zip(payload_pos, com_new)))
+    own = parallel_axis(mass, tuple(fold_sub(c, cn) for c, cn in zip(com, com_new)))
+    load = parallel_axis(payload_mass, tuple(fold_sub(p, cn) for p, cn in zip(payload_pos, com_new)))
     out = tuple(fold_add(fold_add(i, a), b) for i, a, b in zip(inertia, own, load))
     if payload_inertia is not None:
         out = tuple(fold_add(i, ip) for i, ip in zip(out, payload_inertia))

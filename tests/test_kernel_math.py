@@ -5,6 +5,9 @@ checked against the accurate functions, with the rewrite reaching into a scan an
 float64 left alone, and the native one lowered for CUDA.
 """
 
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +15,9 @@ import pytest
 
 from alssa_jax.config import ConfigError, SimConfig
 from alssa_jax.kernel_math import fast_math, kernel_body
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+from kernel_sass import kernel_ttir  # noqa: E402
 
 
 def _laws(x):
@@ -80,11 +86,6 @@ def test_accurate_is_the_function_itself_and_bad_values_are_refused():
 def test_native_fast_math_lowers_to_ptx_approximations():
     """The float32 kernel with kernel_math = fast, built for CUDA on this host: the PTX
     approximations are in its Triton IR, libdevice's accurate exp is not."""
-    import os
-    import sys
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-    from kernel_sass import kernel_ttir
-
     text = kernel_ttir("float32", "euler", "alssa_rbftsm", 1, False, "fast")
     for op in ("lg2.approx.ftz.f32", "rcp.approx.ftz.f32", "sin.approx.ftz.f32", "cos.approx.ftz.f32"):
         assert op in text, op
